@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Create (or bring up to date) the development environment in .venv: Python 3.13,
+# the pinned packages of requirements-dev.txt, and the system libraries that bpy
+# needs to render headless (EGL/Mesa). Idempotent: a second run changes nothing.
+#
+# Python 3.13 is looked for in this order: $WAXWORK_PYTHON, python3.13 on PATH,
+# pyenv's 3.13.* versions.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+fail() { echo "setup_env: FAILED: $*" >&2; exit 1; }
+
+find_python() {
+    local candidates=()
+    [ -n "${WAXWORK_PYTHON:-}" ] && candidates+=("$WAXWORK_PYTHON")
+    command -v python3.13 >/dev/null 2>&1 && candidates+=("$(command -v python3.13)")
+    if command -v pyenv >/dev/null 2>&1; then
+        local root; root=$(pyenv root)
+        for p in "$root"/versions/3.13*/bin/python3.13; do [ -x "$p" ] && candidates+=("$p"); done
+    fi
+    for p in "${candidates[@]}"; do
+        if "$p" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 13))' 2>/dev/null; then
+            echo "$p"; return 0
+        fi
+    done
+    return 1
+}
+
+# System libraries bpy loads for headless rendering (Debian package names).
+need_libs=(libegl1 libgl1 libgl1-mesa-dri libegl-mesa0 libxi6 libxkbcommon0 libsm6 libxrender1 libxxf86vm1 libxfixes3)
+missing=()
+if command -v dpkg-query >/dev/null 2>&1; then
+    for pkg in "${need_libs[@]}"; do
+        dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
+    done
+fi
+if [ ${#missing[@]} -gt 0 ]; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+        echo "setup_env: installing system libraries: ${missing[*]}"
+        apt-get update -qq || fail "apt-get update"
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null \
+            || fail "apt-get install ${missing[*]}"
+    else
+        fail "missing system libraries ${missing[*]}: install them (as root: apt-get install ${missing[*]})"
+    fi
+fi
+
+PY=$(find_python) || fail "Python 3.13 not found (bpy 5.3 needs it): install it, or set WAXWORK_PYTHON=/path/to/python3.13"
+
+if [ ! -x .venv/bin/python ] || ! .venv/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 13))' 2>/dev/null; then
+    rm -rf .venv
+    "$PY" -m venv .venv || fail "could not create .venv with $PY"
+fi
+.venv/bin/python -m pip install --quiet --upgrade pip >/dev/null || fail "pip upgrade"
+.venv/bin/python -m pip install --quiet -r requirements-dev.txt || fail "pip install -r requirements-dev.txt"
+.venv/bin/python -c 'import bpy, numpy, OpenEXR, pytest; print("setup_env: ok: bpy", bpy.app.version_string, "numpy", numpy.__version__)' \
+    || fail "the environment does not import bpy, numpy, OpenEXR and pytest"
