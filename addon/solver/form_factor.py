@@ -51,7 +51,7 @@ _ORDER_ARRAY = np.array(_ORDERS)
 # Fraction of the strip of analyticity the error model relies on.
 _STRIP_MARGIN = 0.75
 # The broadcast path computes in float32: only for targets it can reach.
-_FLOAT32_TOL = 1e-6
+_FLOAT32_TOL = 3e-7
 # Orders of the broadcast path that most poles take (see _edge_integrals).
 _FAST_ORDERS = (2, 3, 4, 6, 8)
 _GL = {p: np.polynomial.legendre.leggauss(p) for p in _ORDERS}
@@ -433,10 +433,10 @@ def _edge_ranges(lo, hi, beta, c, cut, expo):
     origin is the pole's foot.
 
     Edges not flagged ``expo`` are one range with strip ``beta``. Flagged
-    edges are split into zones: |x| <= x_n, where the exponential factor
-    narrows the strip (``_narrow_strip``, with its constant ``c``);
-    x_n <= |x| <= cut with strip ``beta``; and |x| > cut, beyond the decay
-    cutoff, returned apart (not integrated).
+    edges are split into zones where the exponential factor narrows the strip
+    (``_narrow_strip``, with its constant ``c``): |x| <= x_n, where it is
+    narrowest, and x_n <= |x| <= cut, where it is at least pi/3; |x| > cut,
+    beyond the decay cutoff, is returned apart (not integrated).
 
     Returns ranges (lo, hi, strip, owner) and the cut-off parts as (owner,
     lo, hi) for the flagged edges.
@@ -450,7 +450,7 @@ def _edge_ranges(lo, hi, beta, c, cut, expo):
     bounds = [(-cut_e, -x_n), (-x_n, x_n), (x_n, cut_e)]
     parts_lo = [np.maximum(lo_e, a) for a, _ in bounds]
     parts_hi = [np.minimum(hi_e, b) for _, b in bounds]
-    strips = [beta_e, np.minimum(beta_e, _narrow_strip(c_e, parts_lo[1], parts_hi[1])), beta_e]
+    strips = [np.minimum(beta_e, _narrow_strip(c_e, a, b)) for a, b in zip(parts_lo, parts_hi, strict=True)]
     q_lo = np.concatenate([lo[plain], *parts_lo])
     q_hi = np.concatenate([hi[plain], *parts_hi])
     strip = np.concatenate([beta[plain], *strips])
