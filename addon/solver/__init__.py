@@ -27,7 +27,8 @@ from .form_factor import (
 )
 from .fresnel import F_dr, F_r, F_t
 from .materials import PRESETS, Material
-from .reference import form_factor_reference
+from .reference import brute_force_radiosity, form_factor_reference
+from .subsurface import SubsurfaceSolver
 
 __all__ = [
     "DEFAULT_TOLERANCE",
@@ -39,6 +40,8 @@ __all__ = [
     "Material",
     "R_d",
     "R_d_inverse",
+    "SubsurfaceSolver",
+    "brute_force_radiosity",
     "form_factor",
     "form_factor_reference",
 ]

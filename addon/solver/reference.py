@@ -212,3 +212,66 @@ def form_factor_reference(triangles, points, normals, material, mm_per_unit=1.0,
     d = (points[:, None, :] + offset[None, :, None] * normals[:, None, :]).reshape(-1, 3)
     I = pole_integral_reference(tri, d, np.tile(z, m), np.tile(sigma, m), rel_tol).reshape(m, 6)
     return material.alpha_prime / (4.0 * np.pi) * (I[:, :3] + I[:, 3:])
+
+
+def _check_irradiance(irradiance, n_faces):
+    E = np.asarray(irradiance, dtype=np.float64)
+    if E.shape != (n_faces, 3):
+        raise ValueError(f"irradiance must have shape ({n_faces}, 3), one RGB value per face, got {E.shape}")
+    if not np.all(np.isfinite(E)):
+        raise ValueError("irradiance contains NaN or infinite values")
+    return E
+
+
+def brute_force_radiosity(vertices, faces, irradiance, material, mm_per_unit=1.0, receivers=None,
+                          tolerance=1e-6, block=64):
+    """Radiosity by the full sum ``B_i = sum_k E_k F(A_k, x_i)`` (equation 6)
+    over every pair of faces, with the semi-analytic form factor: O(F^2), the
+    answer the hierarchical solver approximates.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+    irradiance : (F, 3) float
+        E per face.
+    material : Material
+    mm_per_unit : float
+    receivers : (R,) int, optional
+        Faces to compute B at (all by default).
+    tolerance : float
+        Form-factor tolerance.
+    block : int
+        Receivers per batch (bounds memory at F pairs each).
+
+    Returns
+    -------
+    B : (R, 3) float64
+        At each receiver face's centroid, along its normal. Degenerate faces
+        emit nothing and receive the average of their neighbours.
+    """
+    from .form_factor import form_factor
+    from .mesh import check_mesh, face_geometry, neighbour_average
+
+    vertices, faces = check_mesh(vertices, faces)
+    E = _check_irradiance(irradiance, len(faces))
+    area, centroid, normal, degenerate = face_geometry(vertices, faces)
+    tri = vertices[faces]
+    receivers = np.arange(len(faces)) if receivers is None else np.asarray(receivers, dtype=np.int64)
+    # Degenerate receivers take their neighbours' average: compute those too.
+    bad = receivers[degenerate[receivers]]
+    touching = np.isin(faces, faces[bad]).any(axis=1) & ~degenerate
+    wanted = np.union1d(receivers[~degenerate[receivers]], np.flatnonzero(touching))
+    live = np.flatnonzero(~degenerate)
+    B = np.zeros((len(faces), 3))
+    for lo in range(0, len(wanted), block):
+        r = wanted[lo:lo + block]
+        rr = np.repeat(r, live.size)
+        ee = np.tile(live, r.size)
+        F = form_factor(tri[ee], centroid[rr], normal[rr], material, mm_per_unit, tolerance)
+        B[r] = (F * E[ee]).reshape(r.size, live.size, 3).sum(axis=1)
+    if bad.size:
+        donors = np.zeros(len(faces))
+        donors[wanted] = area[wanted]
+        B[bad] = neighbour_average(faces, len(vertices), B, donors, bad)
+    return B[receivers]

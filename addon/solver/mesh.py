@@ -1,0 +1,85 @@
+"""Triangle-mesh arrays for the solver: validation of vertices (V, 3) and faces
+(F, 3), per-face geometry (areas, centroids, unit normals, a degenerate mask)
+and face-to-vertex averaging.
+"""
+
+import numpy as np
+
+# A face whose doubled area is below this times its squared longest edge has
+# no usable normal: it emits nothing and receives its neighbours' average.
+DEGENERATE_AREA = 1e-12
+
+
+def check_mesh(vertices, faces):
+    """Validated float64 vertices (V, 3) and int64 faces (F, 3).
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, NaN or infinite positions, out-of-range or negative
+        indices, or an empty mesh.
+    """
+    vertices = np.asarray(vertices)
+    faces = np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3) (triangulate quads and n-gons first), got {faces.shape}")
+    if faces.shape[0] == 0 or vertices.shape[0] == 0:
+        raise ValueError(f"the mesh is empty ({vertices.shape[0]} vertices, {faces.shape[0]} faces)")
+    if not np.issubdtype(faces.dtype, np.integer):
+        if not np.all(np.mod(faces, 1) == 0):
+            raise ValueError("faces must hold integer vertex indices")
+    faces = faces.astype(np.int64)
+    if faces.min() < 0 or faces.max() >= vertices.shape[0]:
+        raise ValueError(
+            f"face indices must lie in [0, {vertices.shape[0]}), got [{faces.min()}, {faces.max()}]"
+        )
+    vertices = vertices.astype(np.float64)
+    if not np.all(np.isfinite(vertices)):
+        raise ValueError("vertices contain NaN or infinite positions")
+    return vertices, faces
+
+
+def face_geometry(vertices, faces):
+    """Per-face geometry.
+
+    Returns
+    -------
+    area : (F,) float64
+    centroid : (F, 3) float64
+    normal : (F, 3) float64
+        Unit normals (right-hand rule on the face's vertex order); zero for
+        degenerate faces.
+    degenerate : (F,) bool
+    """
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.linalg.norm(cross, axis=1)
+    edge2 = np.max(np.sum((np.roll(tri, -1, axis=1) - tri) ** 2, axis=2), axis=1)
+    degenerate = ~(area2 > DEGENERATE_AREA * edge2)
+    normal = np.divide(cross, area2[:, None], out=np.zeros_like(cross), where=~degenerate[:, None])
+    return 0.5 * area2, tri.mean(axis=1), normal, degenerate
+
+
+def vertex_average(faces, n_vertices, values, weights):
+    """Weighted average of per-face ``values`` (F, k) at each vertex (V, k);
+    vertices in no weighted face get zero."""
+    acc = np.zeros((n_vertices, values.shape[1]))
+    wsum = np.zeros(n_vertices)
+    for j in range(3):
+        np.add.at(acc, faces[:, j], values * weights[:, None])
+        np.add.at(wsum, faces[:, j], weights)
+    return np.divide(acc, wsum[:, None], out=np.zeros_like(acc), where=wsum[:, None] > 0)
+
+
+def neighbour_average(faces, n_vertices, values, donor_weight, targets):
+    """For each face in ``targets`` (k,), the average of ``values`` (F, c) over
+    the faces sharing a vertex with it, weighted by ``donor_weight`` (F,)
+    (zero for faces that must not contribute). Returns (k, c); zero where no
+    neighbour contributes."""
+    at_vertex = vertex_average(faces, n_vertices, values, donor_weight)
+    has = vertex_average(faces, n_vertices, np.ones((len(faces), 1)), donor_weight)[:, 0] > 0
+    num = at_vertex[faces[targets]].sum(axis=1)
+    cnt = has[faces[targets]].sum(axis=1)
+    return np.divide(num, cnt[:, None], out=np.zeros_like(num), where=cnt[:, None] > 0)
