@@ -32,9 +32,7 @@ def check_mesh(vertices, faces):
             raise ValueError("faces must hold integer vertex indices")
     faces = faces.astype(np.int64)
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
-        raise ValueError(
-            f"face indices must lie in [0, {vertices.shape[0]}), got [{faces.min()}, {faces.max()}]"
-        )
+        raise ValueError(f"face indices must lie in [0, {vertices.shape[0]}), got [{faces.min()}, {faces.max()}]")
     vertices = vertices.astype(np.float64)
     if not np.all(np.isfinite(vertices)):
         raise ValueError("vertices contain NaN or infinite positions")

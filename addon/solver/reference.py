@@ -223,8 +223,9 @@ def _check_irradiance(irradiance, n_faces):
     return E
 
 
-def brute_force_radiosity(vertices, faces, irradiance, material, mm_per_unit=1.0, receivers=None,
-                          tolerance=1e-6, block=64):
+def brute_force_radiosity(
+    vertices, faces, irradiance, material, mm_per_unit=1.0, receivers=None, tolerance=1e-6, block=64
+):
     """Radiosity by the full sum ``B_i = sum_k E_k F(A_k, x_i)`` (equation 6)
     over every pair of faces, with the semi-analytic form factor: O(F^2), the
     answer the hierarchical solver approximates.
@@ -265,7 +266,7 @@ def brute_force_radiosity(vertices, faces, irradiance, material, mm_per_unit=1.0
     live = np.flatnonzero(~degenerate)
     B = np.zeros((len(faces), 3))
     for lo in range(0, len(wanted), block):
-        r = wanted[lo:lo + block]
+        r = wanted[lo : lo + block]
         rr = np.repeat(r, live.size)
         ee = np.tile(live, r.size)
         F = form_factor(tri[ee], centroid[rr], normal[rr], material, mm_per_unit, tolerance)

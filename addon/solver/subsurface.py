@@ -40,8 +40,9 @@ class SubsurfaceSolver:
     the hierarchical engine replaces it behind the same interface.
     """
 
-    def __init__(self, vertices, faces, material, mm_per_unit=1.0, tolerance=DEFAULT_TOLERANCE, mode="render",
-                 hierarchy="auto"):
+    def __init__(
+        self, vertices, faces, material, mm_per_unit=1.0, tolerance=DEFAULT_TOLERANCE, mode="render", hierarchy="auto"
+    ):
         if not isinstance(material, Material):
             raise TypeError(f"material must be a Material, got {type(material).__name__}")
         if mode not in MODES:
@@ -86,8 +87,12 @@ class SubsurfaceSolver:
         E = _check_irradiance(irradiance, len(self.faces))
         t = time.perf_counter()
         B = brute_force_radiosity(self.vertices, self.faces, E, self.material, self.mm_per_unit)
-        self.stats = {"faces": len(self.faces), "links": len(self.faces) ** 2, "seconds": time.perf_counter() - t,
-                      "mode": self.mode}
+        self.stats = {
+            "faces": len(self.faces),
+            "links": len(self.faces) ** 2,
+            "seconds": time.perf_counter() - t,
+            "mode": self.mode,
+        }
         return B
 
     def vertex_radiosity(self, irradiance):

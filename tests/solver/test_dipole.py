@@ -38,7 +38,12 @@ def test_clearance_bounds_a_pole_lying_in_the_emitter_plane():
     assert np.all(np.isfinite(value))
     s_r = POLE_CLEARANCE * m.z_r[0]
     s_v = np.hypot(m.z_r[0] + m.z_v[0], POLE_CLEARANCE * m.z_v[0])
-    expected = m.alpha_prime[0] / (4 * np.pi) * sum(
-        z * (1 + m.sigma_tr[0] * s) * np.exp(-m.sigma_tr[0] * s) / s**3 for z, s in ((m.z_r[0], s_r), (m.z_v[0], s_v))
+    expected = (
+        m.alpha_prime[0]
+        / (4 * np.pi)
+        * sum(
+            z * (1 + m.sigma_tr[0] * s) * np.exp(-m.sigma_tr[0] * s) / s**3
+            for z, s in ((m.z_r[0], s_r), (m.z_v[0], s_v))
+        )
     )
     np.testing.assert_allclose(value[0, 0], expected, rtol=1e-12)

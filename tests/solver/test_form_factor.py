@@ -1,3 +1,5 @@
+import itertools
+
 import numpy as np
 import pytest
 
@@ -51,8 +53,8 @@ def _fan(radius, rings, sectors):
     radii = np.concatenate([[0.0], np.geomspace(radius * 1e-4, radius, rings)])
     angles = np.linspace(0, 2 * np.pi, sectors + 1)
     tris = []
-    for r0, r1 in zip(radii[:-1], radii[1:], strict=True):
-        for a0, a1 in zip(angles[:-1], angles[1:], strict=True):
+    for r0, r1 in itertools.pairwise(radii):
+        for a0, a1 in itertools.pairwise(angles):
             p = [np.array([r * np.cos(a), r * np.sin(a), 0.0]) for r, a in ((r0, a0), (r1, a0), (r1, a1), (r0, a1))]
             tris.append([p[0], p[1], p[2]])
             if r0 > 0:
@@ -77,9 +79,7 @@ def test_large_plane_returns_the_total_diffuse_reflectance(name, tolerance):
     else:
         d_r = np.tile(-m.z_r[:, None] * UP, (k, 1, 1)).transpose(1, 0, 2)
         d_v = np.tile(m.z_v[:, None] * UP, (k, 1, 1)).transpose(1, 0, 2)
-        omega = np.array(
-            [solid_angle(tri, d_r[c]).sum() + solid_angle(tri, d_v[c]).sum() for c in range(3)]
-        )
+        omega = np.array([solid_angle(tri, d_r[c]).sum() + solid_angle(tri, d_v[c]).sum() for c in range(3)])
         expected = m.alpha_prime / (4 * np.pi) * omega
     # Over some 3,000 triangles the per-triangle tolerance adds up to about itself.
     np.testing.assert_allclose(F, expected, rtol=max(tolerance, 1e-7))
@@ -173,8 +173,8 @@ def test_no_decay_material_matches_the_solid_angle():
     x = x - np.einsum("mc,mc->m", x - tri[:, 0], n)[:, None] * n  # onto the plane
     F = form_factor(tri, x, n, m)
     for c in range(3):
-        expected = m.alpha_prime[c] / (4 * np.pi) * (
-            solid_angle(tri, x - m.z_r[c] * n) + solid_angle(tri, x + m.z_v[c] * n)
+        expected = (
+            m.alpha_prime[c] / (4 * np.pi) * (solid_angle(tri, x - m.z_r[c] * n) + solid_angle(tri, x + m.z_v[c] * n))
         )
         assert relative_error(F[:, c], expected).max() < 1e-5
 

@@ -44,8 +44,13 @@ def test_ply_ascii_and_binary(tmp_path, binary):
 @pytest.mark.skipif(not MODELS.is_dir(), reason="the shared test models (../shared/models) are not on this machine")
 @pytest.mark.parametrize(
     ("name", "faces"),
-    [("horse.ply", 96966), ("stanford-bunny.obj", 69451), ("cheburashka.obj", 13334), ("spot.obj", 5856),
-     ("woody.obj", 1267)],
+    [
+        ("horse.ply", 96966),
+        ("stanford-bunny.obj", 69451),
+        ("cheburashka.obj", 13334),
+        ("spot.obj", 5856),
+        ("woody.obj", 1267),
+    ],
 )
 def test_shared_models_read_with_their_face_counts(name, faces):
     v, f = read_mesh(MODELS / name)

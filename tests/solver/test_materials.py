@@ -6,8 +6,20 @@ from addon.solver import PRESETS, Material, R_d
 
 def test_presets_are_the_twelve_measured_materials():
     assert sorted(PRESETS) == sorted(
-        ["apple", "chicken1", "chicken2", "cream", "ketchup", "marble", "potato", "skimmilk", "skin1", "skin2",
-         "spectralon", "wholemilk"]
+        [
+            "apple",
+            "chicken1",
+            "chicken2",
+            "cream",
+            "ketchup",
+            "marble",
+            "potato",
+            "skimmilk",
+            "skin1",
+            "skin2",
+            "spectralon",
+            "wholemilk",
+        ]
     )
     marble = Material.preset("marble")
     np.testing.assert_array_equal(marble.sigma_s_prime, [2.19, 2.62, 3.00])
