@@ -1,0 +1,136 @@
+"""Waxwork's runtime state: everything the glue remembers between updates that
+is not saved in the .blend file, in one object (``RUNTIME``) that tests reset.
+
+It holds arrays and numbers only, never Blender datablocks (which undo and
+file loading free): objects are keyed by ``ID.session_uid`` (stable across
+renames and undo within a session) and the depsgraph mode, since a render's
+evaluated mesh (render subdivision levels, animated values) differs from the
+viewport's.
+"""
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class ObjectState:
+    """What was last seen and solved for one object in one depsgraph mode.
+
+    Attributes
+    ----------
+    name : str
+        The object's name when last seen (for messages).
+    corner_verts : (L,) int32 or None
+        Vertex of each face corner: with the vertex and face counts, the
+        topology key.
+    counts : tuple
+        (vertices, faces, corners) of the evaluated mesh.
+    faces : (F, 3) int64
+        Triangles of the evaluated mesh, fixed per topology.
+    positions : (V, 3) float32
+        Evaluated vertex positions in object space.
+    matrix : (4, 4) float64
+        ``matrix_world`` of the evaluated object.
+    solver : SubsurfaceSolver or None
+    solver_key : tuple
+        (mm_per_unit, tolerance, mode, hierarchy) the solver was built with.
+    material : Material or None
+    irradiance_key : tuple
+        Everything E depends on besides positions: lights, world, eta,
+        shadow settings.
+    B : (V, 3) float32 or None
+        Radiosity at the vertices from the last successful solve.
+    rgba : (4 V,) float32 or None
+        The buffer ``B`` is written from (RGBA, reused between writes).
+    target : {"DIRECT", "CARRIER"}
+        Where the colours go: the object's own mesh, or a carrier mesh read by
+        a geometry-nodes transfer (topology-changing stacks, shared meshes).
+    needs_write : bool
+        Write ``B`` again even if no input changed (after undo).
+    solves : int
+        Number of solves of this object.
+    stats : dict
+        The solver's figures from the last solve, plus this glue's timings.
+    message : str
+        Why the last update failed or was skipped ("" when it worked).
+    """
+
+    name: str = ""
+    corner_verts: np.ndarray | None = None
+    counts: tuple = ()
+    faces: np.ndarray | None = None
+    positions: np.ndarray | None = None
+    matrix: np.ndarray | None = None
+    solver: object = None
+    solver_key: tuple = ()
+    material: object = None
+    irradiance_key: tuple = ()
+    B: np.ndarray | None = None
+    rgba: np.ndarray | None = None
+    target: str = "DIRECT"
+    needs_write: bool = False
+    solves: int = 0
+    stats: dict = field(default_factory=dict)
+    message: str = ""
+
+
+class Runtime:
+    """The glue's state between updates.
+
+    Attributes
+    ----------
+    objects : dict
+        ``(session_uid, depsgraph mode) -> ObjectState``.
+    busy : bool
+        Set while Waxwork updates the scene: a callback that Blender runs
+        meanwhile (because the colours were written) returns at once.
+    counters : collections.Counter
+        Events seen and what was done with them: "depsgraph_update",
+        "frame_change", "solves", "skip:<reason>", "errors".
+    message : str
+        The last error outside any one object.
+    environment_cache : dict
+        SH coefficients of environment images, by image.
+    """
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self):
+        """Forget everything (file load, tests, unregister)."""
+        self.objects = {}
+        self.busy = False
+        self.counters = Counter()
+        self.message = ""
+        self.environment_cache = {}
+
+    def state(self, uid, mode):
+        """The ``ObjectState`` of object ``uid`` in depsgraph ``mode``, created if new."""
+        key = (uid, mode)
+        if key not in self.objects:
+            self.objects[key] = ObjectState()
+        return self.objects[key]
+
+    def find(self, uid):
+        """The viewport state of object ``uid`` if any, else its render state, else None."""
+        return self.objects.get((uid, "VIEWPORT")) or self.objects.get((uid, "RENDER"))
+
+    def mark_for_write(self):
+        """Have every object's colours written again at its next update, even
+        if no input changed (undo may bring back older colours)."""
+        for state in self.objects.values():
+            state.needs_write = True
+
+    def forget(self, uid):
+        """Drop every state of object ``uid``."""
+        for key in [k for k in self.objects if k[0] == uid]:
+            del self.objects[key]
+
+    def solves(self, uid):
+        """Solves of object ``uid`` over all depsgraph modes."""
+        return sum(s.solves for k, s in self.objects.items() if k[0] == uid)
+
+
+RUNTIME = Runtime()

@@ -1,0 +1,508 @@
+"""Irradiance E (m, 3) entering a translucent surface at points (m, 3) with unit
+normals (m, 3): point, spot, sun and area lights and a distant environment, in
+Blender's light units, optionally times the Fresnel transmittance on entry
+``F_t(eta, cos)`` (equation 5), with self-shadowing from shadow maps.
+
+Conventions follow Cycles (``intern/cycles/scene/light.cpp`` and
+``kernel/light/*.h``), which is the judge in the tests: a point or spot light of
+power P has radiant intensity ``P / (4 pi)``; an area light of power P and
+area A has radiance ``P / (pi A)`` on its front side (local -Z); a sun of
+strength S gives irradiance S on a surface facing it; an Emission shader of
+strength 1 shows its colour. A white diffuse surface therefore renders as
+``E / pi``.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .fresnel import F_t
+from .mesh import face_geometry
+
+LIGHT_KINDS = ("POINT", "SPOT", "SUN", "AREA")
+
+# Shadow-map lookups: a receiver is pushed off its surface along its normal by
+# NORMAL_OFFSET texels and compared with a slack of DEPTH_BIAS texels plus the
+# depth its own surface gains across the filter (slope-scaled bias, the tangent
+# capped at MAX_SLOPE): the usual cures for self-shadowing "acne" on surfaces
+# seen at a slant. Percentage-closer filtering over a PCF_RADIUS neighbourhood
+# softens the texel staircase.
+NORMAL_OFFSET = 1.5
+DEPTH_BIAS = 1.0
+PCF_RADIUS = 1
+MAX_SLOPE = 10.0
+DEFAULT_SHADOW_RESOLUTION = 256
+# Disks and ellipses are integrated as polygons of this many sides, rescaled to
+# the true area (the 64-gon's inscribed area is 0.16% short).
+ELLIPSE_SIDES = 64
+
+
+@dataclass(frozen=True, eq=False)
+class Light:
+    """One light in world units, already converted from Blender's settings.
+
+    Attributes
+    ----------
+    kind : {"POINT", "SPOT", "SUN", "AREA"}
+    color : (3,) float64
+        POINT/SPOT: radiant intensity (power / 4 pi); SUN: irradiance on a
+        facing surface; AREA: radiance of the front face.
+    position : (3,) float64
+        POINT/SPOT/AREA: the light's centre.
+    direction : (3,) float64
+        Unit vector along which the light travels: the spot's axis, the sun's
+        rays, the area light's front normal.
+    radius : float
+        Point/spot sphere radius (``shadow_soft_size``).
+    soft_falloff : bool
+        Point/spot: Blender's soft falloff, ``1 / (d^2 + r^2)`` instead of
+        ``1 / d^2``.
+    cos_half_angle, blend : float
+        Spot cone: cosine of half of ``spot_size``, and ``spot_blend``.
+    corners : (k, 3) float64
+        AREA: the emitting polygon, counter-clockwise seen from the front.
+    use_shadow : bool
+        Whether the light casts (self-)shadows.
+    """
+
+    kind: str
+    color: np.ndarray
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    direction: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -1.0]))
+    radius: float = 0.0
+    soft_falloff: bool = True
+    cos_half_angle: float = -1.0
+    blend: float = 0.0
+    corners: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    use_shadow: bool = True
+
+    def __post_init__(self):
+        if self.kind not in LIGHT_KINDS:
+            raise ValueError(f"light kind must be one of {LIGHT_KINDS}, got {self.kind!r}")
+        for name in ("color", "position", "direction", "corners"):
+            value = np.array(getattr(self, name), dtype=np.float64)
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"light {name} must be finite, got {value.tolist()}")
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        if self.color.shape != (3,):
+            raise ValueError(f"light color must have shape (3,), got {self.color.shape}")
+        if self.kind == "AREA" and (self.corners.ndim != 2 or self.corners.shape[0] < 3):
+            raise ValueError(f"an area light needs corners of shape (k >= 3, 3), got {self.corners.shape}")
+
+    def key(self):
+        """A hashable summary: equal keys mean equal irradiance."""
+        return (
+            self.kind,
+            self.color.tobytes(),
+            self.position.tobytes(),
+            self.direction.tobytes(),
+            self.radius,
+            self.soft_falloff,
+            self.cos_half_angle,
+            self.blend,
+            self.corners.tobytes(),
+            self.use_shadow,
+        )
+
+
+def _fresnel(eta, cos_theta):
+    """``F_t(eta, cos)`` (m,) on entry, or ones when ``eta`` is None."""
+    if eta is None:
+        return np.ones_like(cos_theta)
+    return F_t(eta, cos_theta)
+
+
+def _smoothstep(x):
+    """Cycles' ``smoothstepf``: 3x^2 - 2x^3 on [0, 1], clamped outside."""
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def point_irradiance(points, normals, light, eta=None):
+    """E (m, 3) from a POINT or SPOT ``light``.
+
+    Parameters
+    ----------
+    points, normals : (m, 3) float64
+    light : Light
+    eta : float, optional
+        Relative index of the surface; None for no Fresnel factor.
+
+    Notes
+    -----
+    The sphere (or Blender's soft-falloff disk) of radius r is treated as
+    fully above the receiver's horizon: E = I cos / d^2 for a true sphere
+    (exact there), E = I cos / (d^2 + r^2) with soft falloff (exact on axis).
+    The spot cone attenuates by ``smoothstep((cos - cos_half) / ((1 - cos_half) blend))``
+    of the direction from the light's centre (``kernel/light/spot.h``).
+    """
+    to_light = light.position - points
+    d2 = np.einsum("mc,mc->m", to_light, to_light)
+    d = np.sqrt(d2)
+    w = to_light / np.maximum(d, 1e-300)[:, None]
+    cos_theta = np.einsum("mc,mc->m", w, normals)
+    falloff = 1.0 / (d2 + light.radius**2) if light.soft_falloff else 1.0 / np.maximum(d2, 1e-300)
+    scale = np.maximum(cos_theta, 0.0) * falloff
+    if light.kind == "SPOT":
+        cos_axis = -np.einsum("mc,c->m", w, light.direction)
+        width = (1.0 - light.cos_half_angle) * light.blend
+        if width > 0:
+            scale *= _smoothstep((cos_axis - light.cos_half_angle) / width)
+        else:
+            scale *= cos_axis > light.cos_half_angle
+    scale *= _fresnel(eta, cos_theta)
+    return scale[:, None] * light.color
+
+
+def sun_irradiance(normals, light, eta=None):
+    """E (m, 3) from a SUN ``light`` (a delta direction; ``angle`` is ignored:
+    a disk entirely above the horizon gives the same E)."""
+    cos_theta = -normals @ light.direction
+    scale = np.maximum(cos_theta, 0.0) * _fresnel(eta, cos_theta)
+    return scale[:, None] * light.color
+
+
+def _clip_above(corners, points, normals):
+    """The part of a polygon above each receiver's tangent plane.
+
+    corners (k, 3) -> vertices (m, 2k, 3) relative to each point and a mask
+    (m, 2k) of valid ones (Sutherland-Hodgman against one plane, vectorised:
+    every edge emits its start if above, and its crossing if it crosses).
+    """
+    rel = corners[None, :, :] - points[:, None, :]
+    nxt = np.roll(rel, -1, axis=1)
+    h0 = np.einsum("mkc,mc->mk", rel, normals)
+    h1 = np.roll(h0, -1, axis=1)
+    crossing = (h0 > 0) != (h1 > 0)
+    t = np.divide(h0, h0 - h1, out=np.zeros_like(h0), where=crossing)
+    cut = rel + t[..., None] * (nxt - rel)
+    verts = np.stack([rel, cut], axis=2).reshape(len(points), -1, 3)
+    valid = np.stack([h0 > 0, crossing], axis=2).reshape(len(points), -1)
+    return verts, valid
+
+
+def polygon_irradiance(points, normals, light, eta=None):
+    """E (m, 3) from an AREA ``light``: a one-sided polygon of uniform
+    radiance ``light.color``, clipped to each receiver's horizon.
+
+    Lambert's formula (Arvo 1994, "The irradiance Jacobian for partially
+    occluded polyhedral sources", eq. 1): the vector irradiance of a polygon
+    with vertices v_i (relative to the receiver) is
+    ``Phi = L / 2 * sum_i angle(v_i, v_{i+1}) * unit(v_i x v_{i+1})`` and
+    ``E = -N . Phi`` for the ordering used here. The Fresnel factor is taken
+    along Phi (exact for small lights).
+    """
+    front = np.einsum("mc,c->m", points - light.position, light.direction) > 0
+    E = np.zeros((len(points), 3))
+    if not front.any():
+        return E
+    p, n = points[front], normals[front]
+    verts, valid = _clip_above(light.corners, p, n)
+    # Compact each row's valid vertices by repeating the last valid one over
+    # the invalid slots (leading slots take the first): repeated vertices make
+    # zero-length edges, which contribute nothing.
+    slot = np.where(valid, np.arange(valid.shape[1]), -1)
+    slot = np.maximum.accumulate(slot, axis=1)
+    first = np.argmax(valid, axis=1)
+    slot = np.where(slot < 0, first[:, None], slot)
+    v = np.take_along_axis(verts, slot[..., None], axis=1)
+    u = v / np.maximum(np.linalg.norm(v, axis=2, keepdims=True), 1e-300)
+    u_next = np.roll(u, -1, axis=1)
+    cross = np.cross(u, u_next)
+    sin_a = np.linalg.norm(cross, axis=2)
+    angle = np.arctan2(sin_a, np.einsum("mkc,mkc->mk", u, u_next))
+    gamma = np.divide(cross, sin_a[..., None], out=np.zeros_like(cross), where=sin_a[..., None] > 1e-12)
+    phi = 0.5 * np.einsum("mk,mkc->mc", angle, gamma)
+    form = np.abs(np.einsum("mc,mc->m", phi, n)) * valid.any(axis=1)
+    cos_eff = np.abs(np.einsum("mc,mc->m", phi, n)) / np.maximum(np.linalg.norm(phi, axis=1), 1e-300)
+    E[front] = (form * _fresnel(eta, cos_eff))[:, None] * light.color
+    return E
+
+
+def ellipse_corners(center, axis_u, axis_v, sides=ELLIPSE_SIDES):
+    """(sides, 3) polygon with the area of the ellipse ``center + cos t
+    axis_u + sin t axis_v`` (semi-axes as vectors)."""
+    t = 2.0 * np.pi * np.arange(sides) / sides
+    inscribed = 0.5 * sides * np.sin(2.0 * np.pi / sides) / np.pi
+    r = 1.0 / np.sqrt(inscribed)
+    return center + r * (np.cos(t)[:, None] * axis_u + np.sin(t)[:, None] * axis_v)
+
+
+def hemispherical_transmittance(eta):
+    """``2 * integral_0^1 F_t(eta, mu) mu dmu``: the fraction of uniform
+    incident radiance that enters (1 for ``eta`` None). Gauss-Legendre, 64
+    points (F_t is smooth in mu)."""
+    if eta is None:
+        return 1.0
+    x, w = np.polynomial.legendre.leggauss(64)
+    mu = 0.5 * (x + 1.0)
+    return float(np.sum(w * F_t(eta, mu) * mu))
+
+
+def ambient_irradiance(normals, radiance, eta=None):
+    """E (m, 3) from a uniform environment of ``radiance`` (3,) over the whole
+    hemisphere (unoccluded): ``pi L`` times the hemispherical transmittance."""
+    scale = np.pi * hemispherical_transmittance(eta)
+    return np.broadcast_to(scale * np.asarray(radiance, dtype=np.float64), (len(normals), 3)).copy()
+
+
+def sh9_basis(directions):
+    """Real spherical harmonics up to l = 2 at unit ``directions`` (m, 3) ->
+    (m, 9), in the order (0,0), (1,-1), (1,0), (1,1), (2,-2), (2,-1), (2,0),
+    (2,1), (2,2) (Ramamoorthi and Hanrahan 2001, eq. 3)."""
+    x, y, z = directions[:, 0], directions[:, 1], directions[:, 2]
+    return np.stack(
+        [
+            np.full_like(x, 0.282095),
+            0.488603 * y,
+            0.488603 * z,
+            0.488603 * x,
+            1.092548 * x * y,
+            1.092548 * y * z,
+            0.315392 * (3.0 * z * z - 1.0),
+            1.092548 * x * z,
+            0.546274 * (x * x - y * y),
+        ],
+        axis=1,
+    )
+
+
+def sh9_from_equirect(radiance):
+    """SH coefficients (9, 3) of an environment given as an equirectangular
+    image ``radiance`` (H, W, 3) in Blender's Environment Texture mapping:
+    row 0 at the zenith (+Z); column fraction u looks along azimuth
+    ``a = pi - 2 pi u`` (-X at the left edge, +Y a quarter in, +X in the
+    middle)."""
+    radiance = np.asarray(radiance, dtype=np.float64)
+    H, W = radiance.shape[:2]
+    theta = (np.arange(H) + 0.5) / H * np.pi
+    a = np.pi - 2.0 * np.pi * (np.arange(W) + 0.5) / W
+    st, ct = np.sin(theta), np.cos(theta)
+    d = np.stack(
+        [np.outer(st, np.cos(a)), np.outer(st, np.sin(a)), np.broadcast_to(ct[:, None], (H, W))],
+        axis=-1,
+    ).reshape(-1, 3)
+    solid_angle = np.repeat(st * (np.pi / H) * (2.0 * np.pi / W), W)  # for each texel, row-major
+    Y = sh9_basis(d)
+    return (Y * solid_angle[:, None]).T @ radiance.reshape(-1, 3)
+
+
+# Convolution with the clamped cosine (Ramamoorthi and Hanrahan 2001, eq. 8):
+# A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4 (method notes section 7).
+_SH_COSINE = np.array([np.pi] + [2.0 * np.pi / 3.0] * 3 + [np.pi / 4.0] * 5)
+
+
+def sh9_irradiance(normals, coefficients, eta=None):
+    """E (m, 3) from an environment's SH ``coefficients`` (9, 3) (unoccluded);
+    the Fresnel factor is applied as the hemispherical transmittance."""
+    E = (sh9_basis(normals) * _SH_COSINE) @ np.asarray(coefficients, dtype=np.float64)
+    return np.maximum(E, 0.0) * hemispherical_transmittance(eta)
+
+
+def _rasterize_depth(xy, q, res, perspective):
+    """Minimum depth per texel (res, res) of triangles given in texel
+    coordinates ``xy`` (T, 3, 2) (texel (i, j) has its centre at (i + 0.5,
+    j + 0.5)); +inf where nothing covers.
+
+    ``q`` (T, 3) is the per-vertex quantity that is linear in screen space:
+    the depth itself for an orthographic map, 1 / depth for a perspective one
+    (``perspective=True``, exact for planar triangles). Each triangle also
+    writes the texel under its centroid, so triangles smaller than a texel
+    still occlude.
+    """
+    buf = np.full(res * res, np.inf)
+    lo = np.clip(np.ceil(xy.min(axis=1) - 0.5), 0, res).astype(np.int64)
+    hi = np.clip(np.floor(xy.max(axis=1) - 0.5), -1, res - 1).astype(np.int64)
+    nx = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0)
+    ny = np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
+    a, b, c = xy[:, 0], xy[:, 1], xy[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    count = np.where(np.abs(area) > 1e-12, nx * ny, 0)
+    for first, stop in _chunks(count, 4_000_000):
+        sel = np.arange(first, stop)
+        n = count[sel]
+        tri = np.repeat(sel, n)  # triangle of each candidate texel
+        if tri.size == 0:
+            continue
+        k = np.arange(tri.size) - np.repeat(np.cumsum(n) - n, n)
+        ix = lo[tri, 0] + k % nx[tri]
+        iy = lo[tri, 1] + k // nx[tri]
+        px, py = ix + 0.5, iy + 0.5
+        ta, tb, tc = a[tri], b[tri], c[tri]
+        inv_area = 1.0 / area[tri]
+        # Barycentric coordinates from edge functions.
+        l1 = ((px - ta[:, 0]) * (tc[:, 1] - ta[:, 1]) - (py - ta[:, 1]) * (tc[:, 0] - ta[:, 0])) * inv_area
+        l2 = ((tb[:, 0] - ta[:, 0]) * (py - ta[:, 1]) - (tb[:, 1] - ta[:, 1]) * (px - ta[:, 0])) * inv_area
+        l0 = 1.0 - l1 - l2
+        inside = (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9)
+        w = l0 * q[tri, 0] + l1 * q[tri, 1] + l2 * q[tri, 2]
+        depth = 1.0 / w[inside] if perspective else w[inside]
+        np.minimum.at(buf, (iy * res + ix)[inside], depth)
+    centre = xy.mean(axis=1)
+    cx, cy = np.floor(centre[:, 0]).astype(np.int64), np.floor(centre[:, 1]).astype(np.int64)
+    on = (cx >= 0) & (cx < res) & (cy >= 0) & (cy < res)
+    w = q[on].mean(axis=1)
+    np.minimum.at(buf, cy[on] * res + cx[on], 1.0 / w if perspective else w)
+    return buf.reshape(res, res)
+
+
+def _chunks(count, budget):
+    """Consecutive index ranges of ``count`` whose sums stay near ``budget``."""
+    total = np.cumsum(count)
+    start = 0
+    while start < len(count):
+        base = total[start - 1] if start else 0
+        stop = int(np.searchsorted(total, base + budget, side="right"))
+        stop = max(stop, start + 1)
+        yield start, stop
+        start = stop
+
+
+def _slack(texel, cos_theta):
+    """Depth slack (m,) for receivers whose normals make cosine ``cos_theta``
+    (m,) with the direction to the light, on texels of width ``texel``."""
+    c = np.clip(cos_theta, 1e-6, 1.0)
+    tan = np.minimum(np.sqrt(1.0 - c * c) / c, MAX_SLOPE)
+    return texel * (DEPTH_BIAS + (PCF_RADIUS + 1.0) * tan)
+
+
+def _lookup(depth_map, uv, z, slack):
+    """Fraction (m,) of the PCF neighbourhood of texel coordinates ``uv``
+    (m, 2) whose stored depth is at least ``z - slack`` (m,)."""
+    res = depth_map.shape[0]
+    i0 = np.floor(uv[:, 0]).astype(np.int64)
+    j0 = np.floor(uv[:, 1]).astype(np.int64)
+    lit = np.zeros(len(z))
+    taps = 0
+    for dj in range(-PCF_RADIUS, PCF_RADIUS + 1):
+        for di in range(-PCF_RADIUS, PCF_RADIUS + 1):
+            i = np.clip(i0 + di, 0, res - 1)
+            j = np.clip(j0 + dj, 0, res - 1)
+            lit += depth_map[j, i] >= z - slack
+            taps += 1
+    return lit / taps
+
+
+def _frame(forward):
+    """Rows (right, up, forward) of a rotation whose third axis is ``forward``."""
+    f = forward / np.linalg.norm(forward)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(f[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    r = np.cross(helper, f)
+    r /= np.linalg.norm(r)
+    return np.stack([r, np.cross(f, r), f])
+
+
+def visibility_directional(points, normals, vertices, faces, direction, resolution=DEFAULT_SHADOW_RESOLUTION):
+    """Fraction (m,) of each point lit by parallel light travelling along
+    ``direction`` (3,), from an orthographic shadow map of the triangles
+    ``vertices[faces]`` covering their bounding box."""
+    R = _frame(np.asarray(direction, dtype=np.float64))
+    view = vertices @ R.T
+    lo, hi = view[:, :2].min(axis=0), view[:, :2].max(axis=0)
+    extent = max(float(np.max(hi - lo)), 1e-12) * (1.0 + 2.0 / resolution)
+    texel = extent / resolution
+    origin = 0.5 * (lo + hi) - 0.5 * extent
+    xy = (view[faces][:, :, :2] - origin) / texel
+    depth_map = _rasterize_depth(xy, view[:, 2][faces], resolution, perspective=False)
+    pv = (points + NORMAL_OFFSET * texel * normals) @ R.T
+    uv = (pv[:, :2] - origin) / texel
+    cos_theta = -normals @ R[2]
+    return _lookup(depth_map, uv, pv[:, 2], _slack(texel, cos_theta))
+
+
+# The six faces of a cube map: forward axes; each covers a 90-degree frustum.
+_CUBE_FORWARD = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
+
+
+def visibility_point(points, normals, vertices, faces, position, resolution=DEFAULT_SHADOW_RESOLUTION):
+    """Fraction (m,) of each point lit from ``position`` (3,), from a cube of
+    perspective shadow maps (one per face with receivers) of the triangles
+    ``vertices[faces]``. Triangles crossing a face's near plane are left out
+    of that face."""
+    position = np.asarray(position, dtype=np.float64)
+    rel = points - position
+    axis = np.argmax(np.abs(rel), axis=1)
+    sign = np.take_along_axis(rel, axis[:, None], axis=1)[:, 0] < 0
+    cube_face = 2 * axis + sign
+    vis = np.ones(len(points))
+    scale = float(np.max(np.ptp(vertices, axis=0))) if len(vertices) else 1.0
+    near = 1e-6 * max(scale, 1e-12)
+    rel_v = vertices - position
+    for f in np.unique(cube_face):
+        R = _frame(_CUBE_FORWARD[f])
+        view = rel_v @ R.T
+        z = view[:, 2]
+        keep = np.all(z[faces] > near, axis=1)
+        # A texel at depth z is 2 z / resolution wide (90-degree frustum).
+        xy_v = 0.5 * resolution * (view[:, :2] / np.maximum(z, near)[:, None] + 1.0)
+        tri_xy = xy_v[faces[keep]]
+        outside = np.any(np.all(tri_xy < 0, axis=1) | np.all(tri_xy > resolution, axis=1), axis=1)
+        kept = faces[keep][~outside]
+        depth_map = _rasterize_depth(xy_v[kept], 1.0 / z[kept], resolution, perspective=True)
+        mine = np.flatnonzero(cube_face == f)
+        d = np.linalg.norm(rel[mine], axis=1)
+        texel = 2.0 * d / resolution
+        p = points[mine] + NORMAL_OFFSET * texel[:, None] * normals[mine]
+        pv = (p - position) @ R.T
+        zr = np.maximum(pv[:, 2], near)
+        uv = 0.5 * resolution * (pv[:, :2] / zr[:, None] + 1.0)
+        cos_theta = -np.einsum("mc,mc->m", rel[mine], normals[mine]) / np.maximum(d, 1e-300)
+        vis[mine] = _lookup(depth_map, uv, zr, _slack(texel, cos_theta))
+    return vis
+
+
+def face_irradiance(vertices, faces, lights, environment=None, eta=None, shadow_resolution=DEFAULT_SHADOW_RESOLUTION):
+    """E (F, 3) at each triangle's centroid along its normal, from every
+    light and the environment, with self-shadowing of the triangles
+    themselves for lights whose ``use_shadow`` is set.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+        World positions.
+    faces : (F, 3) int
+    lights : sequence of Light
+    environment : None, (3,) or (9, 3) float
+        Uniform radiance, or SH coefficients (``sh9_from_equirect``).
+    eta : float, optional
+        Relative index for the Fresnel transmittance on entry.
+    shadow_resolution : int
+        Texels per side of each shadow map; 0 turns self-shadowing off.
+
+    Returns
+    -------
+    E : (F, 3) float64
+        Zero for degenerate triangles (no normal).
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    _, centroid, normal, degenerate = face_geometry(vertices, faces)
+    E = np.zeros((len(faces), 3))
+    live = ~degenerate
+    p, n = centroid[live], normal[live]
+    for light in lights:
+        if light.kind == "SUN":
+            e = sun_irradiance(n, light, eta)
+        elif light.kind == "AREA":
+            e = polygon_irradiance(p, n, light, eta)
+        else:
+            e = point_irradiance(p, n, light, eta)
+        if light.use_shadow and shadow_resolution > 0:
+            lit = np.flatnonzero(np.any(e > 0, axis=1))
+            if lit.size:
+                if light.kind == "SUN":
+                    v = visibility_directional(p[lit], n[lit], vertices, faces, light.direction, shadow_resolution)
+                else:
+                    v = visibility_point(p[lit], n[lit], vertices, faces, light.position, shadow_resolution)
+                e[lit] *= v[:, None]
+        E[live] += e
+    if environment is not None:
+        env = np.asarray(environment, dtype=np.float64)
+        if env.shape == (3,):
+            E[live] += ambient_irradiance(n, env, eta)
+        elif env.shape == (9, 3):
+            E[live] += sh9_irradiance(n, env, eta)
+        else:
+            raise ValueError(f"environment must be a (3,) radiance or (9, 3) SH coefficients, got {env.shape}")
+    return E
