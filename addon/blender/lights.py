@@ -4,6 +4,7 @@ light units, which ``addon/solver/irradiance.py`` documents)."""
 
 import math
 
+import bpy
 import numpy as np
 
 from ..solver.irradiance import Light, ellipse_corners, sh9_from_equirect
@@ -85,7 +86,7 @@ def _background(world):
     """(color socket, strength) of the Background node feeding the active
     World Output, or None."""
     tree = world.node_tree
-    if tree is None or not getattr(world, "use_nodes", True):
+    if tree is None or (bpy.app.version < (5, 0, 0) and not world.use_nodes):
         return None
     outputs = [n for n in tree.nodes if n.bl_idname == "ShaderNodeOutputWorld"]
     active = next((n for n in outputs if n.is_active_output), outputs[0] if outputs else None)

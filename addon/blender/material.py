@@ -33,8 +33,8 @@ def _node(nodes, kind, x, y, label=""):
 def build_material(material):
     """Fill ``material``'s node tree with the Waxwork graph (nodes by type id,
     sockets by identifier)."""
-    if hasattr(material, "use_nodes") and not material.use_nodes:
-        material.use_nodes = True  # 4.x; 5.x materials always have a tree
+    if bpy.app.version < (5, 0, 0):
+        material.use_nodes = True  # 5.x materials always have a tree (and deprecate the switch)
     tree = material.node_tree
     nodes, links = tree.nodes, tree.links
     nodes.clear()

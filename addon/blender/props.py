@@ -201,15 +201,12 @@ def mm_per_unit(settings, scene, rest_extent):
     return mm_per_bu * settings.unit_multiplier
 
 
-def rest_extent(mesh, stretch):
-    """Largest side (float) of the bounding box of ``mesh``'s own positions
-    after the linear map ``stretch`` (3, 3)."""
-    n = len(mesh.vertices)
-    if n == 0:
+def rest_extent(positions, stretch):
+    """Largest side (float) of the bounding box of ``positions`` (V, 3) after
+    the linear map ``stretch`` (3, 3); 0 for no positions."""
+    if len(positions) == 0:
         return 0.0
-    co = np.empty(n * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    p = co.reshape(n, 3).astype(np.float64) @ stretch.T
+    p = positions.astype(np.float64) @ stretch.T
     return float(np.max(p.max(axis=0) - p.min(axis=0)))
 
 
