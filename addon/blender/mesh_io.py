@@ -198,6 +198,24 @@ def _carrier_identifier(group):
     return next(s.identifier for s in group.interface.items_tree if getattr(s, "socket_type", "") == "NodeSocketObject")
 
 
+def _get_input(mod, identifier):
+    """A geometry-nodes modifier's input value: ``mod.properties.inputs`` in
+    5.x, an ID property of the modifier in 4.x."""
+    properties = getattr(mod, "properties", None)
+    if properties is not None and hasattr(properties, "inputs"):
+        item = getattr(properties.inputs, identifier, None)
+        return None if item is None else item.value
+    return mod.get(identifier)
+
+
+def _set_input(mod, identifier, value):
+    properties = getattr(mod, "properties", None)
+    if properties is not None and hasattr(properties, "inputs"):
+        getattr(properties.inputs, identifier).value = value
+    else:
+        mod[identifier] = value
+
+
 def transfer_modifier(obj):
     """``obj``'s transfer modifier, or None."""
     return next((m for m in obj.modifiers if _is_transfer(m)), None)
@@ -212,15 +230,17 @@ def ensure_carrier(obj, n):
     if mod is None:
         mod = obj.modifiers.new(names.TRANSFER_MODIFIER, "NODES")
         mod.node_group = group
+        if hasattr(mod, "use_pin_to_last"):
+            mod.use_pin_to_last = True
     last = len(obj.modifiers) - 1
     index = list(obj.modifiers).index(mod)
     if index != last:
         obj.modifiers.move(index, last)
-    carrier = mod.get(ident)
+    carrier = _get_input(mod, ident)
     if not isinstance(carrier, bpy.types.Object) or carrier.type != "MESH":
         mesh = bpy.data.meshes.new(names.CARRIER_PREFIX + obj.name)
         carrier = bpy.data.objects.new(names.CARRIER_PREFIX + obj.name, mesh)
-        mod[ident] = carrier
+        _set_input(mod, ident, carrier)
         obj.update_tag()
     mesh = carrier.data
     if len(mesh.vertices) != n:
@@ -234,7 +254,7 @@ def remove_carrier(obj):
     mod = transfer_modifier(obj)
     if mod is None:
         return
-    carrier = mod.get(_carrier_identifier(mod.node_group)) if mod.node_group is not None else None
+    carrier = _get_input(mod, _carrier_identifier(mod.node_group)) if mod.node_group is not None else None
     obj.modifiers.remove(mod)
     if isinstance(carrier, bpy.types.Object):
         mesh = carrier.data

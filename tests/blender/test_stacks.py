@@ -1,0 +1,85 @@
+"""Modifier stacks that change the topology, shared meshes and several
+objects: the rendered (evaluated) mesh carries the colours solved on it."""
+
+import bpy
+import numpy as np
+
+from addon.blender import mesh_io, names
+from addon.blender.runtime import RUNTIME
+
+from . import scenes
+
+
+def _lit_sphere(name="Ball", location=(0.0, 0.0, 0.0)):
+    ob = scenes.sphere(name, location=location)
+    if "Key" not in bpy.data.objects:
+        scenes.light("POINT", (0.0, -0.1, 0.3), 20.0, name="Key")
+    return ob
+
+
+def test_subdivision_is_solved_at_the_rendered_resolution():
+    ob = _lit_sphere()
+    ob.modifiers.new("Subdivision", "SUBSURF").levels = 1
+    scenes.make_translucent(ob)
+    depsgraph = scenes.update()
+    evaluated = ob.evaluated_get(depsgraph).data
+    state = RUNTIME.find(ob.session_uid)
+    assert len(evaluated.vertices) > len(ob.data.vertices)
+    assert state.B.shape == (len(evaluated.vertices), 3)
+    assert state.stats["triangles"] == len(evaluated.loop_triangles)
+    assert state.target == "CARRIER"
+    assert ob.modifiers[-1].name == names.TRANSFER_MODIFIER
+    assert np.array_equal(scenes.radiance(ob)[:, :3], state.B)
+    assert state.B[:, 0].max() > 10 * state.B[:, 0].min() + 1e-6
+
+
+def test_transfer_stays_last_and_goes_when_the_stack_deforms_only():
+    ob = _lit_sphere()
+    subsurf = ob.modifiers.new("Subdivision", "SUBSURF")
+    subsurf.levels = 1
+    scenes.make_translucent(ob)
+    scenes.update()
+    ob.modifiers.new("Triangulate", "TRIANGULATE")
+    bpy.data.objects["Key"].data.energy = 10.0
+    scenes.update()
+    assert ob.modifiers[-1].name == names.TRANSFER_MODIFIER
+    assert np.array_equal(scenes.radiance(ob)[:, :3], RUNTIME.find(ob.session_uid).B)
+    carrier_name = names.CARRIER_PREFIX + ob.name
+    assert carrier_name in bpy.data.objects
+    ob.modifiers.remove(ob.modifiers["Triangulate"])
+    ob.modifiers.remove(subsurf)
+    scenes.update()
+    state = RUNTIME.find(ob.session_uid)
+    assert state.target == "DIRECT"
+    assert mesh_io.transfer_modifier(ob) is None
+    assert carrier_name not in bpy.data.objects
+    assert np.array_equal(scenes.radiance(ob)[:, :3], state.B)
+
+
+def test_linked_duplicates_each_get_their_own_colours():
+    a = _lit_sphere("A", location=(-0.15, 0.0, 0.0))
+    b = bpy.data.objects.new("B", a.data)
+    b.location = (0.15, 0.0, 0.0)
+    bpy.context.scene.collection.objects.link(b)
+    bpy.data.objects["Key"].location = (-0.15, 0.0, 0.2)
+    scenes.make_translucent(a, b)
+    scenes.update()
+    ca, cb = scenes.radiance(a), scenes.radiance(b)
+    assert RUNTIME.find(a.session_uid).target == RUNTIME.find(b.session_uid).target == "CARRIER"
+    assert ca[:, 0].max() > 2.0 * cb[:, 0].max()
+    assert np.array_equal(ca[:, :3], RUNTIME.find(a.session_uid).B)
+    assert np.array_equal(cb[:, :3], RUNTIME.find(b.session_uid).B)
+
+
+def test_each_object_keeps_its_own_material():
+    a = _lit_sphere("A", location=(-0.1, 0.0, 0.0))
+    b = _lit_sphere("B", location=(0.1, 0.0, 0.0))
+    bpy.data.objects["Key"].location = (0.0, 0.0, 0.3)
+    scenes.make_translucent(a, preset="marble")
+    scenes.make_translucent(b, preset="ketchup")
+    scenes.update()
+    marble, ketchup = scenes.radiance(a)[:, :3], scenes.radiance(b)[:, :3]
+    # Mirror images under a light between them: same geometry, same light.
+    # Ketchup absorbs green and blue far more than marble does.
+    assert ketchup[:, 1].sum() < 0.5 * marble[:, 1].sum()
+    assert a.waxwork.preset == "marble" and b.waxwork.preset == "ketchup"
