@@ -1,8 +1,15 @@
 """Mesh data in and out of Blender as float32/int32 numpy buffers: evaluated
-positions, corners and triangles in; the ``waxwork_radiance`` colours out,
-either onto the object's own mesh or onto a carrier mesh that a small
-geometry-nodes modifier samples by index (for modifier stacks that change
-the topology, and for meshes shared by several objects).
+positions, corners and triangles in; the ``waxwork_radiance`` colours out.
+
+Colours never go into the object's own mesh. They go into a carrier mesh (one
+point per evaluated vertex, in an object linked to no scene) that a
+geometry-nodes modifier, kept last in the object's stack, samples by index
+onto the evaluated mesh. This one path covers stacks that change the topology
+(the colours are solved on, and delivered to, the mesh that is rendered),
+meshes shared by several objects, and renders: writing the object's own mesh
+during an animation render makes the render depsgraph copy that mesh again
+from the original data, whose animated shape-key values are a previous
+frame's (measured with bpy 5.3: the render showed frame 1's shape at frame 3).
 
 Timings measured with bpy 5.3 on 100K vertices (``../shared/notes/blender.md``):
 ``attributes["position"].data.foreach_get("vector", float32)`` 0.05 ms, against
@@ -20,35 +27,6 @@ ATTRIBUTE_LAYOUT = {
     "FLOAT_VECTOR": (np.float32, 3, "vector"),
     "FLOAT_COLOR": (np.float32, 4, "color"),
     "INT": (np.int32, 1, "value"),
-}
-
-# Modifiers that move vertices but keep the topology and the vertex order,
-# so a point attribute of the original mesh reaches the evaluated mesh.
-DEFORM_MODIFIERS = {
-    "ARMATURE",
-    "CAST",
-    "CORRECTIVE_SMOOTH",
-    "CURVE",
-    "DATA_TRANSFER",
-    "DISPLACE",
-    "HOOK",
-    "LAPLACIANDEFORM",
-    "LAPLACIANSMOOTH",
-    "LATTICE",
-    "MESH_DEFORM",
-    "NORMAL_EDIT",
-    "SHRINKWRAP",
-    "SIMPLE_DEFORM",
-    "SMOOTH",
-    "SURFACE_DEFORM",
-    "UV_PROJECT",
-    "UV_WARP",
-    "VERTEX_WEIGHT_EDIT",
-    "VERTEX_WEIGHT_MIX",
-    "VERTEX_WEIGHT_PROXIMITY",
-    "WARP",
-    "WAVE",
-    "WEIGHTED_NORMAL",
 }
 
 
@@ -111,30 +89,6 @@ def ensure_attribute(mesh):
     if attribute is None:
         attribute = mesh.attributes.new(names.ATTRIBUTE, "FLOAT_COLOR", "POINT")
     return attribute
-
-
-def write_radiance(mesh, rgba):
-    """Write flat RGBA float32 ``rgba`` (4 V,) into ``mesh``'s colour attribute."""
-    n = len(mesh.vertices)
-    if rgba.size != 4 * n:
-        raise ValueError(f"{names.ATTRIBUTE} needs {4 * n} values for {n} vertices, got {rgba.size}")
-    ensure_attribute(mesh).data.foreach_set("color", rgba)
-
-
-def remove_attribute(mesh):
-    attribute = mesh.attributes.get(names.ATTRIBUTE)
-    if attribute is not None:
-        mesh.attributes.remove(attribute)
-
-
-def needs_carrier(obj, n_evaluated):
-    """Whether ``obj``'s colours must be carried onto its evaluated mesh by
-    the transfer modifier: the stack has a modifier that may change the
-    topology (shown or not, so that viewport and render agree), the evaluated
-    vertex count differs, or several objects share the mesh."""
-    if obj.data.users > 1 or n_evaluated != len(obj.data.vertices):
-        return True
-    return any(m.type not in DEFORM_MODIFIERS and not _is_transfer(m) for m in obj.modifiers)
 
 
 def _is_transfer(mod):
@@ -221,9 +175,9 @@ def transfer_modifier(obj):
     return next((m for m in obj.modifiers if _is_transfer(m)), None)
 
 
-def ensure_carrier(obj, n):
-    """The carrier mesh (``n`` points) of ``obj``, creating the carrier object
-    and the transfer modifier (kept last in the stack) when missing."""
+def ensure_transfer(obj):
+    """``obj``'s carrier object, creating it and the transfer modifier (kept
+    last in the stack) when missing."""
     group = transfer_group()
     ident = _carrier_identifier(group)
     mod = transfer_modifier(obj)
@@ -241,15 +195,21 @@ def ensure_carrier(obj, n):
         mesh = bpy.data.meshes.new(names.CARRIER_PREFIX + obj.name)
         carrier = bpy.data.objects.new(names.CARRIER_PREFIX + obj.name, mesh)
         _set_input(mod, ident, carrier)
-        obj.update_tag()
-    mesh = carrier.data
+    return carrier
+
+
+def write_radiance(obj, rgba):
+    """Deliver flat RGBA float32 ``rgba`` (4 V,), one colour per vertex of the
+    evaluated mesh, through ``obj``'s carrier."""
+    mesh = ensure_transfer(obj).data
+    n = rgba.size // 4
     if len(mesh.vertices) != n:
         mesh.clear_geometry()
         mesh.vertices.add(n)
-    return mesh
+    ensure_attribute(mesh).data.foreach_set("color", rgba)
 
 
-def remove_carrier(obj):
+def remove_transfer(obj):
     """Remove ``obj``'s transfer modifier and its carrier object and mesh."""
     mod = transfer_modifier(obj)
     if mod is None:

@@ -12,8 +12,8 @@ def _selected_meshes(context):
 
 
 class OBJECT_OT_waxwork_make_translucent(bpy.types.Operator):
-    """Make the selected meshes translucent: add the colour attribute and the
-    Waxwork material, and solve as they deform"""
+    """Make the selected meshes translucent: add the Waxwork material and the
+    modifier that delivers the colour attribute, and solve as they deform"""
 
     bl_idname = names.OT_MAKE_TRANSLUCENT
     bl_label = "Make Translucent"
@@ -42,7 +42,7 @@ class OBJECT_OT_waxwork_make_translucent(bpy.types.Operator):
             settings = ob.waxwork
             if self.preset != "KEEP":
                 settings.preset = self.preset
-            mesh_io.ensure_attribute(ob.data)
+            mesh_io.ensure_transfer(ob)
             material.assign(ob)
             settings.enabled = True
             done.append(ob.name)
@@ -84,7 +84,7 @@ class OBJECT_OT_waxwork_update(bpy.types.Operator):
 
 class OBJECT_OT_waxwork_remove(bpy.types.Operator):
     """Stop shading the selected meshes with Waxwork: restore their materials
-    and remove the colour attribute and the transfer modifier"""
+    and remove the transfer modifier and its carrier"""
 
     bl_idname = names.OT_REMOVE
     bl_label = "Remove"
@@ -104,9 +104,7 @@ class OBJECT_OT_waxwork_remove(bpy.types.Operator):
                 continue
             ob.waxwork.enabled = False
             material.restore(ob)
-            mesh_io.remove_carrier(ob)
-            if not any(o.waxwork.enabled for o in bpy.data.objects if o.data == ob.data):
-                mesh_io.remove_attribute(ob.data)
+            mesh_io.remove_transfer(ob)
             RUNTIME.forget(ob.session_uid)
         return {"FINISHED"}
 

@@ -44,9 +44,6 @@ class ObjectState:
         Radiosity at the vertices from the last successful solve.
     rgba : (4 V,) float32 or None
         The buffer ``B`` is written from (RGBA, reused between writes).
-    target : {"DIRECT", "CARRIER"}
-        Where the colours go: the object's own mesh, or a carrier mesh read by
-        a geometry-nodes transfer (topology-changing stacks, shared meshes).
     needs_write : bool
         Write ``B`` again even if no input changed (after undo).
     solves : int
@@ -69,7 +66,6 @@ class ObjectState:
     irradiance_key: tuple = ()
     B: np.ndarray | None = None
     rgba: np.ndarray | None = None
-    target: str = "DIRECT"
     needs_write: bool = False
     solves: int = 0
     stats: dict = field(default_factory=dict)

@@ -262,17 +262,9 @@ def _update(scene, ob, ob_eval, state, shared):
 
 
 def _write(ob, state):
-    """Write ``state.B`` onto the object's mesh, or onto its carrier when the
-    stack changes the topology (or the mesh is shared)."""
-    n = state.B.shape[0]
+    """Deliver ``state.B`` to the object's evaluated mesh."""
     state.rgba = mesh_io.radiance_solver_to_blender(state.B, state.rgba)
-    if mesh_io.needs_carrier(ob, n):
-        state.target = "CARRIER"
-        mesh_io.write_radiance(mesh_io.ensure_carrier(ob, n), state.rgba)
-    else:
-        state.target = "DIRECT"
-        mesh_io.remove_carrier(ob)
-        mesh_io.write_radiance(ob.data, state.rgba)
+    mesh_io.write_radiance(ob, state.rgba)
 
 
 def rewrite_viewport():

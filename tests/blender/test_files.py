@@ -3,7 +3,7 @@
 import bpy
 import numpy as np
 
-from addon.blender import handlers
+from addon.blender import handlers, mesh_io, names
 from addon.blender.runtime import RUNTIME
 
 from . import scenes
@@ -92,7 +92,8 @@ def test_undo_handler_rewrites_colours_whose_inputs_did_not_change():
     handler has the cached colours written again without a solve."""
     ob, _ = _scene()
     good = scenes.radiance(ob).copy()
-    ob.data.attributes["waxwork_radiance"].data.foreach_set("color", np.zeros(good.size, np.float32))
+    carrier = mesh_io.ensure_transfer(ob).data
+    carrier.attributes[names.ATTRIBUTE].data.foreach_set("color", np.zeros(good.size, np.float32))
     handlers.on_undo()
     scenes.update()
     assert RUNTIME.solves(ob.session_uid) == 1

@@ -4,7 +4,7 @@ objects: the rendered (evaluated) mesh carries the colours solved on it."""
 import bpy
 import numpy as np
 
-from addon.blender import mesh_io, names
+from addon.blender import names
 from addon.blender.runtime import RUNTIME
 
 from . import scenes
@@ -27,32 +27,30 @@ def test_subdivision_is_solved_at_the_rendered_resolution():
     assert len(evaluated.vertices) > len(ob.data.vertices)
     assert state.B.shape == (len(evaluated.vertices), 3)
     assert state.stats["triangles"] == len(evaluated.loop_triangles)
-    assert state.target == "CARRIER"
     assert ob.modifiers[-1].name == names.TRANSFER_MODIFIER
     assert np.array_equal(scenes.radiance(ob)[:, :3], state.B)
     assert state.B[:, 0].max() > 10 * state.B[:, 0].min() + 1e-6
 
 
-def test_transfer_stays_last_and_goes_when_the_stack_deforms_only():
+def test_transfer_stays_last_and_follows_topology_changes():
     ob = _lit_sphere()
-    subsurf = ob.modifiers.new("Subdivision", "SUBSURF")
-    subsurf.levels = 1
     scenes.make_translucent(ob)
     scenes.update()
+    n = len(ob.data.vertices)
+    assert RUNTIME.find(ob.session_uid).B.shape[0] == n
+    ob.modifiers.new("Subdivision", "SUBSURF").levels = 1
     ob.modifiers.new("Triangulate", "TRIANGULATE")
-    bpy.data.objects["Key"].data.energy = 10.0
-    scenes.update()
+    depsgraph = scenes.update()
     assert ob.modifiers[-1].name == names.TRANSFER_MODIFIER
-    assert np.array_equal(scenes.radiance(ob)[:, :3], RUNTIME.find(ob.session_uid).B)
-    carrier_name = names.CARRIER_PREFIX + ob.name
-    assert carrier_name in bpy.data.objects
-    ob.modifiers.remove(ob.modifiers["Triangulate"])
-    ob.modifiers.remove(subsurf)
-    scenes.update()
     state = RUNTIME.find(ob.session_uid)
-    assert state.target == "DIRECT"
-    assert mesh_io.transfer_modifier(ob) is None
-    assert carrier_name not in bpy.data.objects
+    assert state.B.shape[0] == len(ob.evaluated_get(depsgraph).data.vertices) > n
+    assert np.array_equal(scenes.radiance(ob)[:, :3], state.B)
+    assert names.CARRIER_PREFIX + ob.name not in bpy.context.scene.objects
+    ob.modifiers.clear()
+    scenes.update()
+    assert ob.modifiers[-1].name == names.TRANSFER_MODIFIER, "the solve puts a deleted transfer back"
+    state = RUNTIME.find(ob.session_uid)
+    assert state.B.shape[0] == n
     assert np.array_equal(scenes.radiance(ob)[:, :3], state.B)
 
 
@@ -65,7 +63,6 @@ def test_linked_duplicates_each_get_their_own_colours():
     scenes.make_translucent(a, b)
     scenes.update()
     ca, cb = scenes.radiance(a), scenes.radiance(b)
-    assert RUNTIME.find(a.session_uid).target == RUNTIME.find(b.session_uid).target == "CARRIER"
     assert ca[:, 0].max() > 2.0 * cb[:, 0].max()
     assert np.array_equal(ca[:, :3], RUNTIME.find(a.session_uid).B)
     assert np.array_equal(cb[:, :3], RUNTIME.find(b.session_uid).B)

@@ -6,7 +6,7 @@ import bpy
 import numpy as np
 import pytest
 
-from addon.blender import names, sync
+from addon.blender import mesh_io, names, sync
 from addon.blender.runtime import RUNTIME
 
 from . import scenes
@@ -32,9 +32,11 @@ def _solves(*obs):
 
 def test_make_translucent_adds_attribute_material_and_colours(two_balls):
     a, b, _ = two_balls
+    depsgraph = bpy.context.evaluated_depsgraph_get()
     for ob in (a, b):
-        assert ob.data.attributes[names.ATTRIBUTE].data_type == "FLOAT_COLOR"
-        assert ob.data.attributes[names.ATTRIBUTE].domain == "POINT"
+        attribute = ob.evaluated_get(depsgraph).data.attributes[names.ATTRIBUTE]
+        assert attribute.data_type == "FLOAT_COLOR" and attribute.domain == "POINT"
+        assert ob.modifiers[-1].name == names.TRANSFER_MODIFIER
         assert ob.data.materials[0].name == names.MATERIAL
         colours = scenes.radiance(ob)
         assert np.all(np.isfinite(colours)) and colours[:, 0].max() > 0.1
@@ -255,7 +257,9 @@ def test_update_now_rebuilds_and_remove_cleans_up(two_balls):
     a.select_set(True)
     assert bpy.ops.waxwork.remove() == {"FINISHED"}
     assert not a.waxwork.enabled
-    assert names.ATTRIBUTE not in a.data.attributes
+    assert mesh_io.transfer_modifier(a) is None
+    assert names.CARRIER_PREFIX + a.name not in bpy.data.objects
+    assert names.ATTRIBUTE not in a.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.attributes
     assert len(a.data.materials) == 0
     assert RUNTIME.find(a.session_uid) is None
     assert RUNTIME.find(b.session_uid) is not None
