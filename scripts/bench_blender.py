@@ -20,7 +20,7 @@ from pathlib import Path
 import bpy
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import demo  # noqa: E402  (the demo's Suzanne and ear rig)
+import demo  # the demo's Suzanne and ear rig
 
 ROOT = Path(__file__).resolve().parents[1]
 
