@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .fresnel import F_t
-from .mesh import face_geometry
+from .mesh import DEGENERATE_AREA
 
 LIGHT_KINDS = ("POINT", "SPOT", "SUN", "AREA")
 
@@ -309,41 +309,55 @@ def _rasterize_depth(xy, q, res, perspective):
     the depth itself for an orthographic map, 1 / depth for a perspective one
     (``perspective=True``, exact for planar triangles). Each triangle also
     writes the texel under its centroid, so triangles smaller than a texel
-    still occlude.
+    still occlude. Candidate texels are evaluated against per-triangle plane
+    equations (barycentrics and q as affine functions of the texel centre),
+    one gather per candidate: about 3x faster than gathering the vertices.
     """
-    buf = np.full(res * res, np.inf)
-    lo = np.clip(np.ceil(xy.min(axis=1) - 0.5), 0, res).astype(np.int64)
-    hi = np.clip(np.floor(xy.max(axis=1) - 0.5), -1, res - 1).astype(np.int64)
-    nx = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0)
-    ny = np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
-    a, b, c = xy[:, 0], xy[:, 1], xy[:, 2]
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    count = np.where(np.abs(area) > 1e-12, nx * ny, 0)
+    xy = xy.astype(np.float32)
+    q = q.astype(np.float32)
+    x0, x1, x2 = xy[:, 0, 0], xy[:, 1, 0], xy[:, 2, 0]
+    y0, y1, y2 = xy[:, 0, 1], xy[:, 1, 1], xy[:, 2, 1]
+    buf = np.full(res * res, np.inf, dtype=np.float32)
+    lo_x = np.clip(np.ceil(np.minimum(np.minimum(x0, x1), x2) - 0.5), 0, res).astype(np.int64)
+    lo_y = np.clip(np.ceil(np.minimum(np.minimum(y0, y1), y2) - 0.5), 0, res).astype(np.int64)
+    hi_x = np.clip(np.floor(np.maximum(np.maximum(x0, x1), x2) - 0.5), -1, res - 1).astype(np.int64)
+    hi_y = np.clip(np.floor(np.maximum(np.maximum(y0, y1), y2) - 0.5), -1, res - 1).astype(np.int64)
+    nx = np.maximum(hi_x - lo_x + 1, 0)
+    ny = np.maximum(hi_y - lo_y + 1, 0)
+    det = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+    good = np.abs(det) > 1e-12
+    count = np.where(good, nx * ny, 0)
+    inv = np.divide(1.0, det, out=np.zeros_like(det), where=good)
+    # l1 = A1 x + B1 y + C1, l2 = A2 x + B2 y + C2, q = Aq x + Bq y + Cq.
+    A1, B1 = (y2 - y0) * inv, (x0 - x2) * inv
+    A2, B2 = (y0 - y1) * inv, (x1 - x0) * inv
+    C1, C2 = -(A1 * x0 + B1 * y0), -(A2 * x0 + B2 * y0)
+    dq1, dq2 = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]
+    Aq, Bq, Cq = A1 * dq1 + A2 * dq2, B1 * dq1 + B2 * dq2, q[:, 0] + C1 * dq1 + C2 * dq2
+    plane = np.stack([A1, B1, C1, A2, B2, C2, Aq, Bq, Cq], 1)
     for first, stop in _chunks(count, 4_000_000):
-        sel = np.arange(first, stop)
-        n = count[sel]
-        tri = np.repeat(sel, n)  # triangle of each candidate texel
+        n = count[first:stop]
+        tri = np.repeat(np.arange(first, stop), n)  # triangle of each candidate texel
         if tri.size == 0:
             continue
         k = np.arange(tri.size) - np.repeat(np.cumsum(n) - n, n)
-        ix = lo[tri, 0] + k % nx[tri]
-        iy = lo[tri, 1] + k // nx[tri]
-        px, py = ix + 0.5, iy + 0.5
-        ta, tb, tc = a[tri], b[tri], c[tri]
-        inv_area = 1.0 / area[tri]
-        # Barycentric coordinates from edge functions.
-        l1 = ((px - ta[:, 0]) * (tc[:, 1] - ta[:, 1]) - (py - ta[:, 1]) * (tc[:, 0] - ta[:, 0])) * inv_area
-        l2 = ((tb[:, 0] - ta[:, 0]) * (py - ta[:, 1]) - (tb[:, 1] - ta[:, 1]) * (px - ta[:, 0])) * inv_area
-        l0 = 1.0 - l1 - l2
-        inside = (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9)
-        w = l0 * q[tri, 0] + l1 * q[tri, 1] + l2 * q[tri, 2]
-        depth = 1.0 / w[inside] if perspective else w[inside]
-        np.minimum.at(buf, (iy * res + ix)[inside], depth)
-    centre = xy.mean(axis=1)
-    cx, cy = np.floor(centre[:, 0]).astype(np.int64), np.floor(centre[:, 1]).astype(np.int64)
+        w = nx[tri]
+        iy = k // w
+        ix = lo_x[tri] + (k - iy * w)
+        iy += lo_y[tri]
+        px = ix.astype(np.float32) + 0.5
+        py = iy.astype(np.float32) + 0.5
+        c = plane[tri]
+        l1 = c[:, 0] * px + c[:, 1] * py + c[:, 2]
+        l2 = c[:, 3] * px + c[:, 4] * py + c[:, 5]
+        inside = (l1 >= -1e-6) & (l2 >= -1e-6) & (l1 + l2 <= 1.0 + 1e-6)
+        value = (c[:, 6] * px + c[:, 7] * py + c[:, 8])[inside]
+        np.minimum.at(buf, (iy * res + ix)[inside], 1.0 / value if perspective else value)
+    cx = np.floor((x0 + x1 + x2) / 3.0).astype(np.int64)
+    cy = np.floor((y0 + y1 + y2) / 3.0).astype(np.int64)
     on = (cx >= 0) & (cx < res) & (cy >= 0) & (cy < res)
-    w = q[on].mean(axis=1)
-    np.minimum.at(buf, cy[on] * res + cx[on], 1.0 / w if perspective else w)
+    centre = (q[on, 0] + q[on, 1] + q[on, 2]) / 3.0
+    np.minimum.at(buf, cy[on] * res + cx[on], 1.0 / centre if perspective else centre)
     return buf.reshape(res, res)
 
 
@@ -411,45 +425,75 @@ def visibility_directional(points, normals, vertices, faces, direction, resoluti
     return _lookup(depth_map, uv, pv[:, 2], _slack(texel, cos_theta))
 
 
+def _perspective_visibility(points, normals, rel_vertices, faces, R, tan_half, resolution, near):
+    """Visibility (m,) of points (m, 3) seen from the origin of ``rel_vertices``
+    (positions relative to the light) through one perspective shadow map
+    looking along ``R[2]`` with half-width ``tan_half`` (tangent of the half
+    angle). Triangles crossing the near plane are left out."""
+    view = rel_vertices @ R.T
+    z = view[:, 2]
+    keep = np.all(z[faces] > near, axis=1)
+    xy_v = (0.5 * resolution) * (view[:, :2] / (tan_half * np.maximum(z, near))[:, None] + 1.0)
+    kept = faces[keep]
+    depth_map = _rasterize_depth(xy_v[kept], 1.0 / z[kept], resolution, perspective=True)
+    rel = points @ R.T
+    d = np.linalg.norm(rel, axis=1)
+    texel = 2.0 * tan_half * d / resolution  # world width of a texel at the point
+    pv = rel + (NORMAL_OFFSET * texel)[:, None] * (normals @ R.T)
+    zr = np.maximum(pv[:, 2], near)
+    uv = (0.5 * resolution) * (pv[:, :2] / (tan_half * zr)[:, None] + 1.0)
+    cos_theta = -np.einsum("mc,mc->m", rel, normals @ R.T) / np.maximum(d, 1e-300)
+    return _lookup(depth_map, uv, zr, _slack(texel, cos_theta))
+
+
 # The six faces of a cube map: forward axes; each covers a 90-degree frustum.
 _CUBE_FORWARD = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
 
 
 def visibility_point(points, normals, vertices, faces, position, resolution=DEFAULT_SHADOW_RESOLUTION):
-    """Fraction (m,) of each point lit from ``position`` (3,), from a cube of
-    perspective shadow maps (one per face with receivers) of the triangles
-    ``vertices[faces]``. Triangles crossing a face's near plane are left out
-    of that face."""
+    """Fraction (m,) of each point lit from ``position`` (3,), from
+    perspective shadow maps of the triangles ``vertices[faces]``: one frustum
+    around the mesh's bounding sphere when the light is outside it, else a
+    cube (one map per face with receivers)."""
     position = np.asarray(position, dtype=np.float64)
+    rel_v = vertices - position
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    centre = 0.5 * (lo + hi) - position
+    radius = 0.5 * float(np.linalg.norm(hi - lo))
+    dist = float(np.linalg.norm(centre))
+    near = 1e-6 * max(radius, 1e-12)
+    if dist > 1.05 * radius:
+        tan_half = 1.02 * radius / np.sqrt(dist**2 - radius**2)
+        R = _frame(centre)
+        return _perspective_visibility(points - position, normals, rel_v, faces, R, tan_half, resolution, near)
     rel = points - position
     axis = np.argmax(np.abs(rel), axis=1)
     sign = np.take_along_axis(rel, axis[:, None], axis=1)[:, 0] < 0
     cube_face = 2 * axis + sign
     vis = np.ones(len(points))
-    scale = float(np.max(np.ptp(vertices, axis=0))) if len(vertices) else 1.0
-    near = 1e-6 * max(scale, 1e-12)
-    rel_v = vertices - position
     for f in np.unique(cube_face):
-        R = _frame(_CUBE_FORWARD[f])
-        view = rel_v @ R.T
-        z = view[:, 2]
-        keep = np.all(z[faces] > near, axis=1)
-        # A texel at depth z is 2 z / resolution wide (90-degree frustum).
-        xy_v = 0.5 * resolution * (view[:, :2] / np.maximum(z, near)[:, None] + 1.0)
-        tri_xy = xy_v[faces[keep]]
-        outside = np.any(np.all(tri_xy < 0, axis=1) | np.all(tri_xy > resolution, axis=1), axis=1)
-        kept = faces[keep][~outside]
-        depth_map = _rasterize_depth(xy_v[kept], 1.0 / z[kept], resolution, perspective=True)
         mine = np.flatnonzero(cube_face == f)
-        d = np.linalg.norm(rel[mine], axis=1)
-        texel = 2.0 * d / resolution
-        p = points[mine] + NORMAL_OFFSET * texel[:, None] * normals[mine]
-        pv = (p - position) @ R.T
-        zr = np.maximum(pv[:, 2], near)
-        uv = 0.5 * resolution * (pv[:, :2] / zr[:, None] + 1.0)
-        cos_theta = -np.einsum("mc,mc->m", rel[mine], normals[mine]) / np.maximum(d, 1e-300)
-        vis[mine] = _lookup(depth_map, uv, zr, _slack(texel, cos_theta))
+        R = _frame(_CUBE_FORWARD[f])
+        vis[mine] = _perspective_visibility(rel[mine], normals[mine], rel_v, faces, R, 1.0, resolution, near)
     return vis
+
+
+def _face_frames(vertices, faces):
+    """Centroids (F, 3), unit normals (F, 3) and a mask (F,) of triangles with
+    a usable normal (``mesh.DEGENERATE_AREA``, against the two edges from
+    vertex 0). Written out by component: ``mesh.face_geometry`` spends 5x
+    longer on 63K triangles, mostly in ``np.cross`` and ``np.roll``."""
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    e1, e2 = b - a, c - a
+    n = np.empty_like(e1)
+    n[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+    n[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+    n[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    area2 = np.sqrt(np.einsum("fc,fc->f", n, n))
+    scale = np.maximum(np.einsum("fc,fc->f", e1, e1), np.einsum("fc,fc->f", e2, e2))
+    live = area2 > DEGENERATE_AREA * scale
+    n /= np.where(live, area2, 1.0)[:, None]
+    return (a + b + c) / 3.0, n, live
 
 
 def face_irradiance(vertices, faces, lights, environment=None, eta=None, shadow_resolution=DEFAULT_SHADOW_RESOLUTION):
@@ -477,10 +521,10 @@ def face_irradiance(vertices, faces, lights, environment=None, eta=None, shadow_
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
-    _, centroid, normal, degenerate = face_geometry(vertices, faces)
-    E = np.zeros((len(faces), 3))
-    live = ~degenerate
-    p, n = centroid[live], normal[live]
+    centroid, normal, live = _face_frames(vertices, faces)
+    every = bool(live.all())
+    p, n = (centroid, normal) if every else (centroid[live], normal[live])
+    E_live = np.zeros((len(p), 3))
     for light in lights:
         if light.kind == "SUN":
             e = sun_irradiance(n, light, eta)
@@ -496,13 +540,17 @@ def face_irradiance(vertices, faces, lights, environment=None, eta=None, shadow_
                 else:
                     v = visibility_point(p[lit], n[lit], vertices, faces, light.position, shadow_resolution)
                 e[lit] *= v[:, None]
-        E[live] += e
+        E_live += e
     if environment is not None:
         env = np.asarray(environment, dtype=np.float64)
         if env.shape == (3,):
-            E[live] += ambient_irradiance(n, env, eta)
+            E_live += ambient_irradiance(n, env, eta)
         elif env.shape == (9, 3):
-            E[live] += sh9_irradiance(n, env, eta)
+            E_live += sh9_irradiance(n, env, eta)
         else:
             raise ValueError(f"environment must be a (3,) radiance or (9, 3) SH coefficients, got {env.shape}")
+    if every:
+        return E_live
+    E = np.zeros((len(faces), 3))
+    E[live] = E_live
     return E

@@ -260,3 +260,12 @@ def test_light_key_tells_changes_apart():
     b = Light("POINT", color=[1, 1, 1], position=[0, 0, 1])
     c = Light("POINT", color=[1, 1, 1], position=[0, 0, 1.0001])
     assert a.key() == b.key() and a.key() != c.key()
+
+
+def test_degenerate_triangles_receive_nothing():
+    v, f = _grid(4, 1.0)
+    v = np.concatenate([v, [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]])
+    f = np.concatenate([f, [[len(v) - 3, len(v) - 2, len(v) - 1]]])  # collinear: no normal
+    E = face_irradiance(v, f, [Light("SUN", color=[1, 1, 1], direction=[0, 0, -1])], environment=[0.1, 0.1, 0.1])
+    assert np.all(np.isfinite(E))
+    assert np.all(E[-1] == 0) and np.allclose(E[:-1], 1.0 + 0.1 * np.pi)
