@@ -119,6 +119,12 @@ class Runtime:
         for state in self.objects.values():
             state.needs_write = True
 
+    def prune(self, alive):
+        """Drop the states of objects whose ``session_uid`` is not in ``alive``
+        (deleted, or no longer translucent): their solvers hold memory."""
+        for key in [k for k in self.objects if k[0] not in alive]:
+            del self.objects[key]
+
     def forget(self, uid):
         """Drop every state of object ``uid``."""
         for key in [k for k in self.objects if k[0] == uid]:

@@ -83,6 +83,20 @@ def polar_stretch(matrix):
     return (Vt.T * s) @ Vt
 
 
+def _same_positions(p, q):
+    """Whether float32 positions (V, 3) agree to float32 rounding of the
+    mesh's size: deform modifiers at rest (an armature in its rest pose) move
+    vertices by a few ulps when the object moves."""
+    extent = float(np.max(p.max(axis=0) - p.min(axis=0))) if len(p) else 0.0
+    return float(np.max(np.abs(p - q))) <= 8.0 * np.finfo(np.float32).eps * extent
+
+
+def _same_stretch(P, Q):
+    """Whether two polar factors agree to the rounding of Blender's float32
+    matrices (a rotated matrix is orthogonal only to about 1e-7)."""
+    return np.allclose(P, Q, rtol=0.0, atol=1e-6 * max(float(np.abs(P).max()), 1e-300))
+
+
 class _Scene:
     """Inputs shared by every object of one update, read once and on demand."""
 
@@ -132,6 +146,7 @@ def sync(scene, depsgraph, event, force=()):
         shared = _Scene(depsgraph)
         for ob_eval in translucent_objects(depsgraph):
             update_object(scene, ob_eval, shared, ob_eval.original.session_uid in force)
+        RUNTIME.prune({ob.session_uid for ob in bpy.data.objects if ob.type == "MESH" and ob.waxwork.enabled})
         RUNTIME.message = ""
     except Exception as exc:  # never into Blender's event loop
         RUNTIME.counters["errors"] += 1
@@ -191,11 +206,9 @@ def _update(scene, ob, ob_eval, state, shared):
         material.eta,
         shadow_resolution,
     )
-    moved = topology_changed or not np.array_equal(positions, state.positions)
+    moved = topology_changed or not _same_positions(positions, state.positions)
     transformed = state.matrix is None or not np.array_equal(matrix, state.matrix)
-    stretched = transformed and (
-        state.matrix is None or not np.allclose(stretch, polar_stretch(state.matrix), rtol=1e-12, atol=0)
-    )
+    stretched = transformed and (state.matrix is None or not _same_stretch(stretch, polar_stretch(state.matrix)))
     rebuild = topology_changed or state.solver is None or solver_key != state.solver_key
     regeometry = moved or stretched
     rematerial = material != state.material

@@ -80,3 +80,27 @@ def test_each_object_keeps_its_own_material():
     # Ketchup absorbs green and blue far more than marble does.
     assert ketchup[:, 1].sum() < 0.5 * marble[:, 1].sum()
     assert a.waxwork.preset == "marble" and b.waxwork.preset == "ketchup"
+
+
+def test_renders_solve_at_render_levels_and_give_the_viewport_its_colours_back(tmp_path):
+    ob = _lit_sphere()
+    mod = ob.modifiers.new("Subdivision", "SUBSURF")
+    mod.levels, mod.render_levels = 0, 1
+    scenes.make_translucent(ob)
+    scenes.update()
+    viewport = RUNTIME.objects[(ob.session_uid, "VIEWPORT")]
+    assert viewport.B.shape[0] == len(ob.data.vertices)
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    cam.location = (0.0, -1.0, 0.0)
+    cam.rotation_euler = (1.5708, 0.0, 0.0)
+    scene = bpy.context.scene
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    scene.render.engine = "CYCLES"
+    scene.cycles.samples = 1
+    scene.render.resolution_x = scene.render.resolution_y = 8
+    scene.render.filepath = str(tmp_path / "still.png")
+    bpy.ops.render.render(write_still=True)
+    render = RUNTIME.objects[(ob.session_uid, "RENDER")]
+    assert render.B.shape[0] > viewport.B.shape[0]
+    assert np.array_equal(scenes.radiance(ob)[:, :3], viewport.B)

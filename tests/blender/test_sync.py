@@ -271,8 +271,48 @@ def test_deleting_and_renaming_objects(two_balls):
     scenes.pose(arm, 0.5)
     scenes.update()
     assert _solves(a, b) == [2, 1]
+    uid = b.session_uid
     bpy.data.objects.remove(b)
     bpy.data.objects["Key"].data.energy = 3.0
     scenes.update()
     assert _solves(a)[0] == 3
     assert RUNTIME.counters["errors"] == 0
+    assert RUNTIME.find(uid) is None, "a deleted object's solver is freed"
+
+
+class _Spy:
+    """Counts calls of a solver's methods, passing them through."""
+
+    def __init__(self, solver):
+        self.calls = {"update_geometry": 0, "set_material": 0}
+        for name in self.calls:
+            method = getattr(solver, name)
+
+            def wrapped(*args, _name=name, _method=method, **kwargs):
+                self.calls[_name] += 1
+                return _method(*args, **kwargs)
+
+            setattr(solver, name, wrapped)
+
+
+def test_lights_and_rigid_moves_keep_the_geometry_and_materials_update_coefficients(two_balls):
+    a, _, arm = two_balls
+    solver = RUNTIME.find(a.session_uid).solver
+    spy = _Spy(solver)
+    bpy.data.objects["Key"].data.energy = 30.0
+    scenes.update()
+    a.location = (-0.3, 0.1, 0.0)
+    a.rotation_euler = (0.2, 0.0, 0.5)
+    scenes.update()
+    assert spy.calls == {"update_geometry": 0, "set_material": 0}
+    a.waxwork.preset = "skin1"
+    scenes.update()
+    assert spy.calls == {"update_geometry": 0, "set_material": 1}
+    scenes.pose(arm, 0.4)
+    scenes.update()
+    assert spy.calls == {"update_geometry": 1, "set_material": 1}
+    a.scale = (1.0, 1.0, 2.0)
+    scenes.update()
+    assert spy.calls["update_geometry"] == 2, "a stretch changes the distances"
+    assert RUNTIME.find(a.session_uid).solver is solver
+    assert _solves(a)[0] == 6
