@@ -76,12 +76,16 @@ def flap(arm, angle):
 
 
 def ensure_waxwork():
-    """Register Waxwork from this repository unless an installed copy runs."""
-    if not any(getattr(h, "__name__", "") == "on_frame_change" for h in bpy.app.handlers.frame_change_post):
-        sys.path.insert(0, str(ROOT))
-        import addon
+    """Register Waxwork from this repository unless an installed copy runs;
+    returns the function that undoes it (bpy 4.5 hangs at exit while Python
+    handlers remain)."""
+    if any(getattr(h, "__name__", "") == "on_frame_change" for h in bpy.app.handlers.frame_change_post):
+        return lambda: None
+    sys.path.insert(0, str(ROOT))
+    import addon
 
-        addon.register()
+    addon.register()
+    return addon.unregister
 
 
 def build(levels, frames, resolution, engine):
@@ -148,7 +152,14 @@ def main(argv):
     parser.add_argument("--engine", choices=sorted(ENGINES), default="EEVEE")
     parser.add_argument("--output", default=str(ROOT / "renders" / "demo"))
     args = parser.parse_args(argv)
-    ensure_waxwork()
+    release = ensure_waxwork()
+    try:
+        run(args)
+    finally:
+        release()
+
+
+def run(args):
     out = Path(args.output).resolve()
     out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()

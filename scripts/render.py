@@ -66,13 +66,15 @@ def waxwork_runtime():
 
 def ensure_waxwork():
     """Waxwork's runtime state, registering the add-on from this repository
-    when no installed copy is enabled."""
-    if waxwork_runtime() is None:
-        sys.path.insert(0, str(ROOT))
-        import addon
+    when no installed copy is enabled; and the function that undoes that
+    registration (bpy 4.5 hangs at exit while Python handlers remain)."""
+    if waxwork_runtime() is not None:
+        return waxwork_runtime(), lambda: None
+    sys.path.insert(0, str(ROOT))
+    import addon
 
-        addon.register()
-    return waxwork_runtime()
+    addon.register()
+    return waxwork_runtime(), addon.unregister
 
 
 def configure(scene, args):
@@ -113,7 +115,14 @@ def render(scene, ranges, output):
 
 def main(argv):
     args = parse_args(argv)
-    runtime = ensure_waxwork()
+    runtime, release = ensure_waxwork()
+    try:
+        run(args, runtime)
+    finally:
+        release()
+
+
+def run(args, runtime):
     if args.blend:
         bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
     elif not bpy.data.filepath:
