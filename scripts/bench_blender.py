@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import bpy
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import demo  # the demo's Suzanne and ear rig
@@ -55,6 +56,23 @@ def scene(levels, triangles, mode):
     for o in (back, cam):
         bpy.context.scene.collection.objects.link(o)
     return ob, arm, cam
+
+
+class StubSolver:
+    """Stands in for ``SubsurfaceSolver`` with the same interface and almost
+    no work, to time the glue alone (``--stub-solver``)."""
+
+    def __init__(self, vertices, faces, material, mm_per_unit=1.0, tolerance=0.02, mode="render", hierarchy="auto"):
+        self.n, self.mode, self.stats = len(vertices), mode, {}
+
+    def update_geometry(self, vertices):
+        pass
+
+    def set_material(self, material):
+        pass
+
+    def vertex_radiosity(self, irradiance):
+        return np.full((self.n, 3), float(irradiance.mean()))
 
 
 class HandlerClock:
@@ -104,6 +122,7 @@ def main(argv):
     parser.add_argument("--overhead-levels", type=int, default=3, help="Suzanne levels for the 30K-vertex mesh")
     parser.add_argument("--rate-levels", type=int, default=3)
     parser.add_argument("--rate-triangles", type=int, default=30000)
+    parser.add_argument("--stub-solver", action="store_true", help="time the glue with a do-nothing solver")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     import addon
@@ -111,7 +130,10 @@ def main(argv):
     from addon.blender.runtime import RUNTIME
 
     addon.register()
-    print(f"bench_blender: bpy {bpy.app.version_string}, {args.updates} updates per figure (medians)")
+    if args.stub_solver:
+        sync.SubsurfaceSolver = StubSolver
+    solver = "a stub solver" if args.stub_solver else "the solver"
+    print(f"bench_blender: bpy {bpy.app.version_string}, {solver}, {args.updates} updates per figure (medians)")
 
     # 1. Handler overhead, 30K vertices.
     ob, arm, cam = scene(args.overhead_levels, None, "RENDER")

@@ -31,6 +31,9 @@ NORMAL_OFFSET = 1.5
 DEPTH_BIAS = 1.0
 PCF_RADIUS = 1
 MAX_SLOPE = 10.0
+# The rasterizer handles triangles whose bounding box spans at most this many
+# texels each way in broadcast blocks of the box's shape.
+MAX_BLOCK = 4
 DEFAULT_SHADOW_RESOLUTION = 256
 # Disks and ellipses are integrated as polygons of this many sides, rescaled to
 # the true area (the 64-gon's inscribed area is 0.16% short).
@@ -137,15 +140,18 @@ def point_irradiance(points, normals, light, eta=None):
     The spot cone attenuates by ``smoothstep((cos - cos_half) / ((1 - cos_half) blend))``
     of the direction from the light's centre (``kernel/light/spot.h``).
     """
-    to_light = light.position - points
-    d2 = np.einsum("mc,mc->m", to_light, to_light)
-    d = np.sqrt(d2)
-    w = to_light / np.maximum(d, 1e-300)[:, None]
-    cos_theta = np.einsum("mc,mc->m", w, normals)
+    # By coordinate rows: fast when the caller passes transposed (3, m)
+    # arrays, as face_irradiance does.
+    x, y, z = (light.position[k] - points[:, k] for k in range(3))
+    nx, ny, nz = normals[:, 0], normals[:, 1], normals[:, 2]
+    d2 = x * x + y * y + z * z
+    inv_d = 1.0 / np.sqrt(np.maximum(d2, 1e-300))
+    cos_theta = (x * nx + y * ny + z * nz) * inv_d
     falloff = 1.0 / (d2 + light.radius**2) if light.soft_falloff else 1.0 / np.maximum(d2, 1e-300)
     scale = np.maximum(cos_theta, 0.0) * falloff
     if light.kind == "SPOT":
-        cos_axis = -np.einsum("mc,c->m", w, light.direction)
+        a = light.direction
+        cos_axis = -(x * a[0] + y * a[1] + z * a[2]) * inv_d
         width = (1.0 - light.cos_half_angle) * light.blend
         if width > 0:
             scale *= _smoothstep((cos_axis - light.cos_half_angle) / width)
@@ -158,7 +164,8 @@ def point_irradiance(points, normals, light, eta=None):
 def sun_irradiance(normals, light, eta=None):
     """E (m, 3) from a SUN ``light`` (a delta direction; ``angle`` is ignored:
     a disk entirely above the horizon gives the same E)."""
-    cos_theta = -normals @ light.direction
+    a = light.direction
+    cos_theta = -(normals[:, 0] * a[0] + normals[:, 1] * a[1] + normals[:, 2] * a[2])
     scale = np.maximum(cos_theta, 0.0) * _fresnel(eta, cos_theta)
     return scale[:, None] * light.color
 
@@ -300,23 +307,26 @@ def sh9_irradiance(normals, coefficients, eta=None):
     return np.maximum(E, 0.0) * hemispherical_transmittance(eta)
 
 
-def _rasterize_depth(xy, q, res, perspective):
-    """Minimum depth per texel (res, res) of triangles given in texel
-    coordinates ``xy`` (T, 3, 2) (texel (i, j) has its centre at (i + 0.5,
-    j + 0.5)); +inf where nothing covers.
+def _rasterize_depth(x, y, q, corners, res, perspective):
+    """Minimum depth per texel (res, res) of triangles; +inf where nothing
+    covers.
 
-    ``q`` (T, 3) is the per-vertex quantity that is linear in screen space:
-    the depth itself for an orthographic map, 1 / depth for a perspective one
-    (``perspective=True``, exact for planar triangles). Each triangle also
-    writes the texel under its centroid, so triangles smaller than a texel
-    still occlude. Candidate texels are evaluated against per-triangle plane
-    equations (barycentrics and q as affine functions of the texel centre),
-    one gather per candidate: about 3x faster than gathering the vertices.
+    ``x``, ``y`` (V,) are the vertices' texel coordinates (texel (i, j) has
+    its centre at (i + 0.5, j + 0.5)) and ``corners`` (3, T) the triangles'
+    vertex indices. ``q`` (V,) is the per-vertex quantity that is linear in
+    screen space: the depth itself for an orthographic map, 1 / depth for a
+    perspective one (``perspective=True``, exact for planar triangles). Each
+    triangle also writes the texel under its centroid, so triangles smaller
+    than a texel still occlude. Candidate texels are tested against
+    per-triangle plane equations (barycentrics and q as affine functions of
+    the texel centre): one gather per candidate. Arrays are one contiguous
+    row per coordinate: strided (T, 3, 2) slices made every operation 3-10x
+    slower (63K triangles, numpy 2.5).
     """
-    xy = xy.astype(np.float32)
-    q = q.astype(np.float32)
-    x0, x1, x2 = xy[:, 0, 0], xy[:, 1, 0], xy[:, 2, 0]
-    y0, y1, y2 = xy[:, 0, 1], xy[:, 1, 1], xy[:, 2, 1]
+    x, y, q = (np.asarray(a, dtype=np.float32) for a in (x, y, q))
+    x0, x1, x2 = np.take(x, corners)
+    y0, y1, y2 = np.take(y, corners)
+    q0, q1, q2 = np.take(q, corners)
     buf = np.full(res * res, np.inf, dtype=np.float32)
     lo_x = np.clip(np.ceil(np.minimum(np.minimum(x0, x1), x2) - 0.5), 0, res).astype(np.int64)
     lo_y = np.clip(np.ceil(np.minimum(np.minimum(y0, y1), y2) - 0.5), 0, res).astype(np.int64)
@@ -332,31 +342,52 @@ def _rasterize_depth(xy, q, res, perspective):
     A1, B1 = (y2 - y0) * inv, (x0 - x2) * inv
     A2, B2 = (y0 - y1) * inv, (x1 - x0) * inv
     C1, C2 = -(A1 * x0 + B1 * y0), -(A2 * x0 + B2 * y0)
-    dq1, dq2 = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]
-    Aq, Bq, Cq = A1 * dq1 + A2 * dq2, B1 * dq1 + B2 * dq2, q[:, 0] + C1 * dq1 + C2 * dq2
+    dq1, dq2 = q1 - q0, q2 - q0
+    Aq, Bq, Cq = A1 * dq1 + A2 * dq2, B1 * dq1 + B2 * dq2, q0 + C1 * dq1 + C2 * dq2
     plane = np.stack([A1, B1, C1, A2, B2, C2, Aq, Bq, Cq], 1)
-    for first, stop in _chunks(count, 4_000_000):
-        n = count[first:stop]
-        tri = np.repeat(np.arange(first, stop), n)  # triangle of each candidate texel
-        if tri.size == 0:
-            continue
-        k = np.arange(tri.size) - np.repeat(np.cumsum(n) - n, n)
-        w = nx[tri]
-        iy = k // w
-        ix = lo_x[tri] + (k - iy * w)
-        iy += lo_y[tri]
+
+    def splat(ix, iy, c):
+        """Test candidate texels ``ix``, ``iy`` of triangles with planes ``c``
+        (broadcast against them) and keep the nearest depths."""
         px = ix.astype(np.float32) + 0.5
         py = iy.astype(np.float32) + 0.5
-        c = plane[tri]
         l1 = c[:, 0] * px + c[:, 1] * py + c[:, 2]
         l2 = c[:, 3] * px + c[:, 4] * py + c[:, 5]
         inside = (l1 >= -1e-6) & (l2 >= -1e-6) & (l1 + l2 <= 1.0 + 1e-6)
         value = (c[:, 6] * px + c[:, 7] * py + c[:, 8])[inside]
         np.minimum.at(buf, (iy * res + ix)[inside], 1.0 / value if perspective else value)
+
+    # Triangles with small boxes, grouped by box shape (w x h texels): all
+    # w h candidates of a group at once by broadcasting, with no
+    # per-candidate gathers or divisions. Larger boxes: a flat candidate list.
+    small = (count > 0) & (nx <= MAX_BLOCK) & (ny <= MAX_BLOCK)
+    shape = np.where(small, nx * (MAX_BLOCK + 1) + ny, -1)
+    order = np.argsort(shape, kind="stable")
+    sorted_shape = shape[order]
+    for key in np.unique(shape[small]):
+        w, h = divmod(int(key), MAX_BLOCK + 1)
+        lo_k, hi_k = np.searchsorted(sorted_shape, [key, key + 1])
+        sel = order[lo_k:hi_k]
+        oy, ox = np.divmod(np.arange(w * h), w)
+        ix = np.take(lo_x, sel)[:, None] + ox
+        iy = np.take(lo_y, sel)[:, None] + oy
+        splat(ix, iy, np.take(plane, sel, axis=0)[:, :, None])
+    placed = small | (count == 0)
+    rest = np.flatnonzero(~placed)
+    for first, stop in _chunks(count[rest], 4_000_000):
+        sel = rest[first:stop]
+        n = count[sel]
+        tri = np.repeat(sel, n)  # triangle of each candidate texel
+        k = np.arange(tri.size) - np.repeat(np.cumsum(n) - n, n)
+        w = np.take(nx, tri)
+        iy = k // w
+        ix = np.take(lo_x, tri) + (k - iy * w)
+        iy += np.take(lo_y, tri)
+        splat(ix, iy, np.take(plane, tri, axis=0))
     cx = np.floor((x0 + x1 + x2) / 3.0).astype(np.int64)
     cy = np.floor((y0 + y1 + y2) / 3.0).astype(np.int64)
     on = (cx >= 0) & (cx < res) & (cy >= 0) & (cy < res)
-    centre = (q[on, 0] + q[on, 1] + q[on, 2]) / 3.0
+    centre = (q0[on] + q1[on] + q2[on]) / 3.0
     np.minimum.at(buf, cy[on] * res + cx[on], 1.0 / centre if perspective else centre)
     return buf.reshape(res, res)
 
@@ -385,15 +416,16 @@ def _lookup(depth_map, uv, z, slack):
     """Fraction (m,) of the PCF neighbourhood of texel coordinates ``uv``
     (m, 2) whose stored depth is at least ``z - slack`` (m,)."""
     res = depth_map.shape[0]
+    flat = depth_map.ravel()
     i0 = np.floor(uv[:, 0]).astype(np.int64)
     j0 = np.floor(uv[:, 1]).astype(np.int64)
+    threshold = z - slack
     lit = np.zeros(len(z))
     taps = 0
     for dj in range(-PCF_RADIUS, PCF_RADIUS + 1):
+        row = np.clip(j0 + dj, 0, res - 1) * res
         for di in range(-PCF_RADIUS, PCF_RADIUS + 1):
-            i = np.clip(i0 + di, 0, res - 1)
-            j = np.clip(j0 + dj, 0, res - 1)
-            lit += depth_map[j, i] >= z - slack
+            lit += np.take(flat, row + np.clip(i0 + di, 0, res - 1)) >= threshold
             taps += 1
     return lit / taps
 
@@ -417,8 +449,9 @@ def visibility_directional(points, normals, vertices, faces, direction, resoluti
     extent = max(float(np.max(hi - lo)), 1e-12) * (1.0 + 2.0 / resolution)
     texel = extent / resolution
     origin = 0.5 * (lo + hi) - 0.5 * extent
-    xy = (view[faces][:, :, :2] - origin) / texel
-    depth_map = _rasterize_depth(xy, view[:, 2][faces], resolution, perspective=False)
+    columns = np.ascontiguousarray(view.T)
+    x, y = (columns[0] - origin[0]) / texel, (columns[1] - origin[1]) / texel
+    depth_map = _rasterize_depth(x, y, columns[2], np.ascontiguousarray(faces.T), resolution, perspective=False)
     pv = (points + NORMAL_OFFSET * texel * normals) @ R.T
     uv = (pv[:, :2] - origin) / texel
     cos_theta = -normals @ R[2]
@@ -430,12 +463,15 @@ def _perspective_visibility(points, normals, rel_vertices, faces, R, tan_half, r
     (positions relative to the light) through one perspective shadow map
     looking along ``R[2]`` with half-width ``tan_half`` (tangent of the half
     angle). Triangles crossing the near plane are left out."""
-    view = rel_vertices @ R.T
-    z = view[:, 2]
-    keep = np.all(z[faces] > near, axis=1)
-    xy_v = (0.5 * resolution) * (view[:, :2] / (tan_half * np.maximum(z, near))[:, None] + 1.0)
-    kept = faces[keep]
-    depth_map = _rasterize_depth(xy_v[kept], 1.0 / z[kept], resolution, perspective=True)
+    x, y, z = np.ascontiguousarray((rel_vertices @ R.T).T)
+    corners = np.ascontiguousarray(faces.T)
+    keep = np.all(np.take(z, corners) > near, axis=0)
+    if not keep.all():
+        corners = np.ascontiguousarray(corners[:, keep])
+    scale = (0.5 * resolution) / (tan_half * np.maximum(z, near))
+    depth_map = _rasterize_depth(
+        x * scale + 0.5 * resolution, y * scale + 0.5 * resolution, 1.0 / np.maximum(z, near), corners, resolution, True
+    )
     rel = points @ R.T
     d = np.linalg.norm(rel, axis=1)
     texel = 2.0 * tan_half * d / resolution  # world width of a texel at the point
@@ -481,19 +517,24 @@ def visibility_point(points, normals, vertices, faces, position, resolution=DEFA
 def _face_frames(vertices, faces):
     """Centroids (F, 3), unit normals (F, 3) and a mask (F,) of triangles with
     a usable normal (``mesh.DEGENERATE_AREA``, against the two edges from
-    vertex 0). Written out by component: ``mesh.face_geometry`` spends 5x
-    longer on 63K triangles, mostly in ``np.cross`` and ``np.roll``."""
-    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
-    e1, e2 = b - a, c - a
-    n = np.empty_like(e1)
-    n[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
-    n[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
-    n[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    area2 = np.sqrt(np.einsum("fc,fc->f", n, n))
-    scale = np.maximum(np.einsum("fc,fc->f", e1, e1), np.einsum("fc,fc->f", e2, e2))
+    vertex 0). Centroids and normals are transposed views of contiguous
+    (3, F) rows: computed by rows, this takes a fifth of the time of
+    ``mesh.face_geometry`` on 63K triangles (strided (F, 3) columns made every
+    operation several times slower)."""
+    columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).T)
+    corners = np.ascontiguousarray(faces.T)
+    ax, bx, cx = np.take(columns[0], corners)
+    ay, by, cy = np.take(columns[1], corners)
+    az, bz, cz = np.take(columns[2], corners)
+    e1 = (bx - ax, by - ay, bz - az)
+    e2 = (cx - ax, cy - ay, cz - az)
+    n = np.stack([e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]])
+    area2 = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    scale = np.maximum(e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2, e2[0] ** 2 + e2[1] ** 2 + e2[2] ** 2)
     live = area2 > DEGENERATE_AREA * scale
-    n /= np.where(live, area2, 1.0)[:, None]
-    return (a + b + c) / 3.0, n, live
+    n /= np.where(live, area2, 1.0)
+    centroid = np.stack([ax + bx + cx, ay + by + cy, az + bz + cz]) / 3.0
+    return centroid.T, n.T, live
 
 
 def face_irradiance(vertices, faces, lights, environment=None, eta=None, shadow_resolution=DEFAULT_SHADOW_RESOLUTION):

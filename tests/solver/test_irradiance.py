@@ -269,3 +269,41 @@ def test_degenerate_triangles_receive_nothing():
     E = face_irradiance(v, f, [Light("SUN", color=[1, 1, 1], direction=[0, 0, -1])], environment=[0.1, 0.1, 0.1])
     assert np.all(np.isfinite(E))
     assert np.all(E[-1] == 0) and np.allclose(E[:-1], 1.0 + 0.1 * np.pi)
+
+
+@pytest.mark.parametrize("perspective", [False, True])
+def test_rasterizer_matches_a_texel_by_texel_reference(perspective):
+    """Random triangles from sub-texel to map-sized, against testing every
+    texel centre against every triangle (plus each centroid's texel)."""
+    from addon.solver.irradiance import _rasterize_depth
+
+    rng = np.random.default_rng(4)
+    res, T = 32, 60
+    centre = rng.uniform(-2, res + 2, size=(T, 1, 2))
+    size = 10 ** rng.uniform(-1, 1.3, size=(T, 1, 1))
+    xy = centre + size * rng.normal(size=(T, 3, 2))
+    depth = rng.uniform(1.0, 5.0, size=(T, 3))
+    q = 1.0 / depth if perspective else depth
+    x, y = xy[:, :, 0].ravel(), xy[:, :, 1].ravel()
+    corners = np.arange(3 * T).reshape(T, 3).T.copy()
+    got = _rasterize_depth(x, y, q.ravel(), corners, res, perspective)
+    want = np.full((res, res), np.inf)
+    J, I = np.meshgrid(np.arange(res) + 0.5, np.arange(res) + 0.5, indexing="ij")
+    for t in range(T):
+        (ax, ay), (bx, by), (cx, cy) = xy[t]
+        det = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+        if abs(det) < 1e-9:
+            continue
+        l1 = ((I - ax) * (cy - ay) - (J - ay) * (cx - ax)) / det
+        l2 = ((bx - ax) * (J - ay) - (by - ay) * (I - ax)) / det
+        inside = (l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1)
+        w = (1 - l1 - l2) * q[t, 0] + l1 * q[t, 1] + l2 * q[t, 2]
+        d = 1.0 / w if perspective else w
+        want = np.where(inside, np.minimum(want, d), want)
+        ci, cj = int(np.floor((ax + bx + cx) / 3)), int(np.floor((ay + by + cy) / 3))
+        if 0 <= ci < res and 0 <= cj < res:
+            c = q[t].mean()
+            want[cj, ci] = min(want[cj, ci], 1.0 / c if perspective else c)
+    finite = np.isfinite(want)
+    assert np.array_equal(np.isfinite(got), finite)
+    assert np.allclose(got[finite], want[finite], rtol=1e-4)
