@@ -28,10 +28,11 @@ from .form_factor import (
 from .fresnel import F_dr, F_r, F_t
 from .materials import PRESETS, Material
 from .reference import brute_force_radiosity, form_factor_reference
-from .subsurface import SubsurfaceSolver
+from .subsurface import MODES, SubsurfaceSolver
 
 __all__ = [
     "DEFAULT_TOLERANCE",
+    "MODES",
     "POLE_CLEARANCE",
     "PRESETS",
     "F_dr",

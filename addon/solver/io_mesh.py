@@ -135,3 +135,22 @@ def read_mesh(path):
     if path.lower().endswith(".ply"):
         return read_ply(path)
     raise ValueError(f"unsupported mesh file {path!r} (OBJ or PLY)")
+
+
+def sphere(level, radius=1.0):
+    """A sphere of 8 * 4^level triangles: an octahedron split 4-to-1 ``level``
+    times with the new vertices pushed to the sphere (a test and benchmark
+    mesh of known size, like the paper's subdivision models).
+
+    Returns vertices (V, 3) float64 and faces (F, 3) int64.
+    """
+    from .hierarchy_subdivision import butterfly_level
+
+    v = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
+    f = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    for _ in range(level):
+        f_new, P = butterfly_level(f, v.shape[0])
+        v = P.apply(v)
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        f = f_new
+    return v * radius, f

@@ -1,0 +1,413 @@
+"""Links between tree nodes (section 5.2): which (receiver, emitter) pairs the
+radiosity gather uses, chosen level by level from the (root, root) link by a
+refinement oracle, and their transport coefficients.
+
+Two kinds, as flat arrays:
+
+- **far** links (any nodes): the emitter point-sampled at its centroid with a
+  second-order correction from its second moments, and the first-order
+  variation over the receiver (in position and normal) kept as gradients, so
+  that the push-down is exact to first order: 7 coefficients per channel.
+- **near** links (leaf receiver, leaf emitter): the form factor of the emitter
+  triangle at the receiver's centroid (``form_factor``).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dipole import POLE_CLEARANCE, pole_offsets, pole_term
+from .form_factor import form_factor
+
+# Links per block in coefficient computations.
+_BLOCK = 8192
+
+
+@dataclass(frozen=True)
+class Oracle:
+    """Thresholds of the refinement oracle, all set from one tolerance.
+
+    A far link is accepted when, in every channel, its estimated error is
+    below ``relative`` of its own value or below ``absolute`` times the
+    channel's uniform-light response ``R_d total`` (so links whose transport is
+    negligible may be coarse: the paper's suggested magnitude-aware oracle).
+    The error estimates are scaled by ``emitter_scale`` and
+    ``receiver_scale``, measured ratios of actual to estimated error
+    (docs/design.md).
+
+    Attributes
+    ----------
+    relative : float
+    absolute : float
+    emitter_scale : float
+    receiver_scale : float
+    form_factor_tolerance : float
+        Tolerance passed to ``form_factor`` for near links.
+    """
+
+    relative: float
+    absolute: float
+    emitter_scale: float = 1.0
+    receiver_scale: float = 1.0
+    form_factor_tolerance: float = 1e-3
+
+    @classmethod
+    def from_tolerance(cls, tolerance):
+        # The estimates are bounds: on the benchmark meshes accepted links err
+        # 5 to 50 times less than estimated, and their errors partly cancel in
+        # B; 0.2 keeps B's error a few times under the tolerance there
+        # (docs/benchmarks.md).
+        return cls(
+            relative=tolerance,
+            absolute=0.02 * tolerance,
+            emitter_scale=0.2,
+            receiver_scale=0.2,
+            form_factor_tolerance=min(1e-3, 0.01 * tolerance),
+        )
+
+
+@dataclass
+class Links:
+    """The link set of one solve.
+
+    Attributes
+    ----------
+    far_recv, far_emit : (k,) int64
+        Node indices.
+    far_coef : (k, 7, 3) float64
+        Per channel: value at the receiver centroid, gradient in position (3)
+        and in normal (3), each per unit irradiance of the emitter.
+    near_recv, near_emit : (j,) int64
+        Leaf node indices.
+    near_coef : (j, 3) float64
+        Form factors.
+    cubature : (k,) bool
+        Far links whose leaf emitter takes the 7-point rule.
+    """
+
+    far_recv: np.ndarray
+    far_emit: np.ndarray
+    far_coef: np.ndarray
+    near_recv: np.ndarray
+    near_emit: np.ndarray
+    near_coef: np.ndarray
+    cubature: np.ndarray
+
+    @property
+    def count(self):
+        return self.far_recv.shape[0] + self.near_recv.shape[0]
+
+
+def sorted_by_receiver(recv, *arrays):
+    """``recv`` and ``arrays`` reordered by receiver (stable), as the gather needs."""
+    order = np.argsort(recv, kind="stable")
+    return (recv[order], *(a[order] for a in arrays))
+
+
+def refine(tree, geom, material, oracle):
+    """Link set by level-synchronous refinement from (root, root).
+
+    Every candidate link of a round is tested at once; those that fail open
+    the larger of the receiver and the emitter that is over budget and not a
+    leaf, and the children form the next round. Links whose nodes
+    overlap (self links) always open; leaf pairs that fail become near links.
+
+    Returns
+    -------
+    far : (k, 2) int64
+        (receiver, emitter) node pairs for point-sampled links.
+    cubature : (k,) bool
+        Far links whose leaf emitter takes the 7-point rule.
+    near : (j, 2) int64
+        (receiver, emitter) leaf pairs for form-factor links.
+    candidates : int
+        Links tested in all.
+    """
+    is_leaf = tree.is_leaf
+    nchild = np.diff(tree.child_ptr)
+    r_cand = np.array([tree.root])
+    e_cand = np.array([tree.root])
+    far, cub, near = [], [], []
+    tested = 0
+    while r_cand.size:
+        tested += r_cand.size
+        bad_e, bad_r, cubature = link_badness(geom, is_leaf, r_cand, e_cand, material, oracle)
+        ok = (bad_e <= 1.0) & (bad_r <= 1.0)
+        leaf_r, leaf_e = is_leaf[r_cand], is_leaf[e_cand]
+        both = ~ok & leaf_r & leaf_e
+        far.append(np.stack([r_cand[ok], e_cand[ok]], axis=1))
+        cub.append(cubature[ok])
+        near.append(np.stack([r_cand[both], e_cand[both]], axis=1))
+        go = ~ok & ~both
+        r, e = r_cand[go], e_cand[go]
+        # Open the larger node (as in hierarchical radiosity), of those that
+        # are over budget and can open.
+        size_e = np.where(is_leaf[e] | (bad_e[go] <= 1.0), -1.0, geom.radius[e])
+        size_r = np.where(is_leaf[r] | (bad_r[go] <= 1.0), -1.0, geom.radius[r])
+        open_e = size_e >= size_r
+        r1, e1 = _open(tree, nchild, r[open_e], e[open_e], side="emitter")
+        r2, e2 = _open(tree, nchild, r[~open_e], e[~open_e], side="receiver")
+        r_cand = np.concatenate([r1, r2])
+        e_cand = np.concatenate([e1, e2])
+    return np.concatenate(far), np.concatenate(cub), np.concatenate(near), tested
+
+
+def _open(tree, nchild, r, e, side):
+    """Replace each (r, e) by (r, child of e) or (child of r, e)."""
+    node = e if side == "emitter" else r
+    other = r if side == "emitter" else e
+    counts = nchild[node]
+    first = np.repeat(tree.child_ptr[node], counts)
+    within = np.arange(first.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    kids = tree.children[first + within]
+    rep = np.repeat(other, counts)
+    return (rep, kids) if side == "emitter" else (kids, rep)
+
+
+def link_badness(geom, is_leaf, r, e, material, oracle):
+    """How far a far link (r, e) would be over the oracle's budget, on the
+    emitter side and the receiver side (k,) each (at most 1 is acceptable,
+    ``inf`` where the nodes overlap), and whether a leaf emitter needs the
+    7-point rule rather than its centroid (k,) bool.
+
+    Per channel the kernel varies on the length ``1 / kappa``,
+    ``kappa = 3/sep + sigma_tr``, so a node of radius r spans ``q = r kappa``
+    of it. A cluster emitter's error after its second-moment correction is
+    about ``q^3 / 6``; a leaf emitter is integrated by the 7-point rule, whose
+    error is below ``0.1 (eta/2)^6``, ``eta = 2 r / sep`` (``form_factor``).
+    A cluster receiver's error after the first-order push-down is about
+    ``q^2 / 2`` (its normal spread, from its flatness, moves the poles by about
+    ``z_v sqrt(2 (1 - A'/A))``); a leaf receiver's is zero (it is evaluated
+    at its own centroid). Separations are measured from the receiver's poles
+    (up to z_v off the surface), and the link's transport is bounded by a
+    point sample at the closest approach.
+    """
+    # Distances from the emitter to the receiver's deepest real and highest
+    # virtual pole: the kernel's singularities, up to z_v off the surface.
+    z_r, z_v = float(material.z_r.max()), float(material.z_v.max())
+    w = geom.centroid[e] - geom.centroid[r]
+    wN = np.einsum("kc,kc->k", w, geom.normal[r])
+    ww = np.einsum("kc,kc->k", w, w)
+    d_r = np.sqrt(np.maximum(ww + 2.0 * z_r * wN + z_r**2, 0.0))
+    d_v = np.sqrt(np.maximum(ww - 2.0 * z_v * wN + z_v**2, 0.0))
+    reach = geom.radius[r] + geom.radius[e]
+    sep = np.minimum(d_r, d_v) - reach
+    near_r, near_v = d_r - reach, d_v - reach
+    overlap = ~(sep > 0)
+    sep = np.where(overlap, 1.0, sep)
+    spread = float(material.z_v.max()) * np.sqrt(np.maximum(2.0 * (1.0 - geom.flatness[r]), 0.0))
+    r_r = np.where(is_leaf[r], 0.0, np.maximum(geom.radius[r], spread))
+    r_e = geom.radius[e]
+    leaf_e = is_leaf[e]
+    err_cubature = 0.1 * (r_e / sep) ** 6  # 0.1 (eta / 2)^6 with eta = 2 r / sep
+    area = geom.area[e]
+    bad_e = np.zeros(r.shape[0])
+    bad_r = np.zeros(r.shape[0])
+    cubature = np.zeros(r.shape[0], dtype=bool)
+    R_total = material.total_diffuse_reflectance
+    for c in range(3):
+        sigma = material.sigma_tr[c]
+        kappa = 3.0 / sep + sigma
+        # A leaf takes the centroid (with its exact second moment) where that
+        # is good enough, else the 7-point rule.
+        err_point = (r_e * kappa) ** 3 / 6.0
+        err_e = np.where(leaf_e, np.minimum(err_point, err_cubature + (sigma * r_e) ** 6 / 720.0), err_point)
+        err_r = (r_r * kappa) ** 2 / 2.0
+        # At the closest approach: the kernel there bounds it over both nodes.
+        transport = (
+            area
+            * (material.alpha_prime[c] / (4.0 * np.pi))
+            * (
+                pole_term(np.maximum(near_r, material.z_r[c]), material.z_r[c], sigma)
+                + pole_term(np.maximum(near_v, material.z_v[c]), material.z_v[c], sigma)
+            )
+        )
+        # Budget per channel: relative to the link, or absolute against R_d total.
+        budget = np.maximum(oracle.relative, oracle.absolute * R_total[c] / np.maximum(transport, 1e-300))
+        bad_e = np.maximum(bad_e, oracle.emitter_scale * err_e / budget)
+        bad_r = np.maximum(bad_r, oracle.receiver_scale * err_r / budget)
+        cubature |= leaf_e & (oracle.emitter_scale * err_point > budget)
+    bad_e[overlap] = np.inf
+    bad_r[overlap] = np.inf
+    return bad_e, bad_r, cubature
+
+
+def far_coefficients(tree, geom, triangles, r, e, cubature, material):
+    """Coefficients (k, 7, 3) of far links (see ``Links.far_coef``).
+
+    An emitter is its centroid with a second-order correction from its second
+    moment M, or, where ``cubature`` (k,) says so, its triangle's 7-point rule.
+    For pole
+    ``p = x + c N`` of the receiver, emitter point y with weight A, ``f`` the
+    pole kernel at ``s = |y - p|`` and ``w = (y - p)/s``:
+
+        value    = A [f + (f'' w.Mw + f'/s (tr M - w.Mw)) / 2]
+        d/dx     = -A f' w            (the pole moves with x)
+        d/dN     = -A c f' w          (and with the normal, by c)
+
+    summed over the poles and points, times ``alpha'/(4 pi)``.
+    """
+    from .form_factor import _CUBATURE_BARY, _CUBATURE_W
+
+    k = r.shape[0]
+    coef = np.zeros((k, 7, 3))
+    cl = np.flatnonzero(~cubature)
+    lf = np.flatnonzero(cubature)
+    # Blocks small enough for the temporaries to stay in cache (3x faster).
+    for lo in range(0, cl.size, _BLOCK):
+        c = cl[lo : lo + _BLOCK]
+        coef[c] = _sampled(
+            geom.centroid[r[c]],
+            geom.normal[r[c]],
+            geom.centroid[e[c]][:, None, :],
+            geom.area[e[c]][:, None],
+            geom.normal[e[c]],
+            geom.second_moment[e[c]],
+            material,
+        )
+    for lo in range(0, lf.size, _BLOCK // 7):
+        c = lf[lo : lo + _BLOCK // 7]
+        tri = triangles[tree.order[e[c]]]
+        pts = (
+            _CUBATURE_BARY[:, 0, None] * tri[:, None, 0]
+            + _CUBATURE_BARY[:, 1, None] * tri[:, None, 1]
+            + _CUBATURE_BARY[:, 2, None] * tri[:, None, 2]
+        )
+        w = geom.area[e[c]][:, None] * _CUBATURE_W[None, :]
+        coef[c] = _sampled(geom.centroid[r[c]], geom.normal[r[c]], pts, w, geom.normal[e[c]], None, material)
+    return coef
+
+
+def _sampled(x, N, y, A, n_e, M, material):
+    """Far-link coefficients (k, 7, 3) from emitter sample points y (k, q, 3)
+    of weights A (k, q) on a plane of normal n_e (k, 3) (and, for single
+    points, second moments M (k, 6)). The pole clearance from the emitter's
+    plane is that of ``form_factor`` (``dipole.POLE_CLEARANCE``).
+
+    With ``D = y - x``, pole p at ``x + c_p N`` sees ``y`` at
+    ``s^2 = |D|^2 - 2 c_p D.N + c_p^2``, so the per-point products are shared
+    by the six poles, and the gradients need only two contractions over the
+    points per channel (2.5 us -> 0.3 us per link, measured).
+    """
+    offset, z, sigma = pole_offsets(material)
+    k = x.shape[0]
+    D = np.moveaxis(y - x[:, None, :], -1, 0)  # (3, k, q)
+    dd = D[0] * D[0] + D[1] * D[1] + D[2] * D[2]
+    dN = D[0] * N[:, 0, None] + D[1] * N[:, 1, None] + D[2] * N[:, 2, None]
+    dn = D[0] * n_e[:, 0, None] + D[1] * n_e[:, 1, None] + D[2] * n_e[:, 2, None]
+    Nn = np.einsum("kc,kc->k", N, n_e)[:, None]
+    if M is not None:
+        # Quadratic forms of M with D and N, for w.Mw at every pole.
+        Dk, Nk = D[:, :, 0], N.T
+        MD = _sym_mul(M, Dk)
+        MN = _sym_mul(M, Nk)
+        DMD = np.sum(Dk * MD, axis=0)[:, None]
+        DMN = np.sum(Dk * MN, axis=0)[:, None]
+        NMN = np.sum(Nk * MN, axis=0)[:, None]
+        trM = (M[:, 0] + M[:, 1] + M[:, 2])[:, None]
+    coef = np.zeros((k, 7, 3))
+    scale = material.alpha_prime / (4.0 * np.pi)
+    for ch in range(3):
+        U = np.zeros(dd.shape)  # sum over the channel's poles of A f'/s
+        cU = np.zeros(k)
+        c2U = np.zeros(k)
+        UN = np.zeros(dd.shape)  # sum of c A f'/s, for the normal gradient
+        value = np.zeros(k)
+        for p in (ch, ch + 3):
+            c = offset[p]
+            h = dn - c * Nn
+            s2 = dd - 2.0 * c * dN + c * c + np.maximum((POLE_CLEARANCE * z[p]) ** 2 - h * h, 0.0)
+            s = np.sqrt(s2)
+            ss = sigma[p] * s
+            ex = np.exp(-ss) * z[p]
+            inv = 1.0 / s
+            inv3 = inv * inv * inv
+            f0 = ex * (1.0 + ss) * inv3
+            f1 = -ex * (3.0 + ss * (3.0 + ss)) * inv3 * inv
+            v = f0
+            if M is not None:
+                f2 = ex * (12.0 + ss * (12.0 + ss * (5.0 + ss))) * inv3 * inv * inv
+                wMw = (DMD - 2.0 * c * DMN + c * c * NMN) / s2
+                v = f0 + 0.5 * (f2 * wMw + f1 * inv * (trM - wMw))
+            value += np.sum(A * v, axis=1)
+            u = A * f1 * inv
+            U += u
+            UN += c * u
+            su = u.sum(axis=1)
+            cU += c * su
+            c2U += c * c * su
+        # d/dx = -sum A f' (D - c N)/s ; d/dN = -sum c A f' (D - c N)/s
+        gx = -np.stack([np.sum(U * D[j], axis=1) for j in range(3)], axis=1) + cU[:, None] * N
+        gN = -np.stack([np.sum(UN * D[j], axis=1) for j in range(3)], axis=1) + c2U[:, None] * N
+        coef[:, 0, ch] = scale[ch] * value
+        coef[:, 1:4, ch] = scale[ch] * gx
+        coef[:, 4:7, ch] = scale[ch] * gN
+    return coef
+
+
+def _sym_mul(M, v):
+    """Symmetric 3x3 matrices M (k, 6) (xx, yy, zz, xy, xz, yz) times vectors
+    v (3, k) -> (3, k)."""
+    return np.stack(
+        [
+            M[:, 0] * v[0] + M[:, 3] * v[1] + M[:, 4] * v[2],
+            M[:, 3] * v[0] + M[:, 1] * v[1] + M[:, 5] * v[2],
+            M[:, 4] * v[0] + M[:, 5] * v[1] + M[:, 2] * v[2],
+        ]
+    )
+
+
+def near_coefficients(tree, triangles, geom, r, e, material, tolerance):
+    """Form factors (j, 3) of near links: emitter leaf triangle at the receiver
+    leaf's centroid and normal (mm)."""
+    tri = triangles[tree.order[e]]
+    return form_factor(tri, geom.centroid[r], _unit(geom.normal[r]), material, 1.0, tolerance)
+
+
+def _unit(n):
+    """Normals with zero rows (degenerate leaves) replaced by +z: such
+    receivers are overwritten by their neighbours' average afterwards."""
+    out = n.copy()
+    bad = ~(np.linalg.norm(n, axis=1) > 0.5)
+    out[bad] = [0.0, 0.0, 1.0]
+    return out
+
+
+@dataclass
+class Reference:
+    """Node geometry (centroid (n, 3), normal (n, 3), radius (n,)) at which
+    kept coefficients were computed (incremental mode)."""
+
+    centroid: np.ndarray
+    normal: np.ndarray
+    radius: np.ndarray
+
+
+def snapshot(geom):
+    return Reference(geom.centroid.copy(), geom.normal.copy(), geom.radius.copy())
+
+
+def refresh(ref, geom, nodes):
+    """Take the current geometry as the reference of ``nodes`` (mask)."""
+    ref.centroid[nodes] = geom.centroid[nodes]
+    ref.normal[nodes] = geom.normal[nodes]
+    ref.radius[nodes] = geom.radius[nodes]
+
+
+def node_motion(ref, geom, material):
+    """How far each node (n,) has moved since its reference, mm: centroid
+    shift, radius change, and the poles' shift from its normal's turn."""
+    return (
+        np.linalg.norm(geom.centroid - ref.centroid, axis=1)
+        + np.abs(geom.radius - ref.radius)
+        + float(material.z_v.max()) * np.linalg.norm(geom.normal - ref.normal, axis=1)
+    )
+
+
+def staleness(geom, moved, r, e, material):
+    """Estimated relative change (k,) of link coefficients from node motion:
+    the kernel's log-derivative ``3/d + sigma_tr`` times the motion of both
+    ends (d the centroid distance, at least the node radii)."""
+    d = np.linalg.norm(geom.centroid[r] - geom.centroid[e], axis=1)
+    d = np.maximum(d, geom.radius[r] + geom.radius[e] + float(material.z_r.min()))
+    return (3.0 / d + float(material.sigma_tr.max())) * (moved[r] + moved[e])
