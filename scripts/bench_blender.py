@@ -2,11 +2,13 @@
 depsgraph (``view_layer.update()`` after each pose change, as the UI does):
 
 1. handler overhead (everything but the solve itself) per update on a
-   30K-vertex Suzanne, and the cost of updates that change no input;
+   30K-vertex Suzanne, and the cost of updates that change no input: timed
+   with a stub in place of the solver, since the glue's work does not depend
+   on the solver's;
 2. updates per second posing an armature on a 30K-triangle Suzanne, per
-   evaluation mode.
+   evaluation mode, with the real solver (unless ``--stub-solver``).
 
-    python scripts/bench_blender.py [--updates 10] [--modes render incremental]
+    python scripts/bench_blender.py [--updates 10] [--modes RENDER INCREMENTAL] [--tolerance 0.1]
 
 Prints one line per figure; nothing is asserted.
 """
@@ -39,7 +41,7 @@ def suzanne_mesh(levels, triangles=None):
     return ob, arm
 
 
-def scene(levels, triangles, mode):
+def scene(levels, triangles, mode, tolerance=None):
     bpy.ops.wm.read_homefile(use_empty=True)
     ob, arm = suzanne_mesh(levels, triangles)
     for o in bpy.context.selected_objects:
@@ -49,6 +51,8 @@ def scene(levels, triangles, mode):
     bpy.ops.waxwork.make_translucent(preset="marble")
     ob.waxwork.scale_mode = "OBJECT_SIZE"
     ob.waxwork.mode = mode
+    if tolerance:
+        ob.waxwork.tolerance = tolerance
     back = bpy.data.objects.new("Back", bpy.data.lights.new("Back", "POINT"))
     back.data.energy = 1500.0
     back.location = (0.0, 3.0, 0.8)
@@ -60,7 +64,7 @@ def scene(levels, triangles, mode):
 
 class StubSolver:
     """Stands in for ``SubsurfaceSolver`` with the same interface and almost
-    no work, to time the glue alone (``--stub-solver``)."""
+    no work, to time the glue alone."""
 
     def __init__(self, vertices, faces, material, mm_per_unit=1.0, tolerance=0.02, mode="render", hierarchy="auto"):
         self.n, self.mode, self.stats = len(vertices), mode, {}
@@ -122,7 +126,8 @@ def main(argv):
     parser.add_argument("--overhead-levels", type=int, default=3, help="Suzanne levels for the 30K-vertex mesh")
     parser.add_argument("--rate-levels", type=int, default=3)
     parser.add_argument("--rate-triangles", type=int, default=30000)
-    parser.add_argument("--stub-solver", action="store_true", help="time the glue with a do-nothing solver")
+    parser.add_argument("--stub-solver", action="store_true", help="part 2 with the stub solver too")
+    parser.add_argument("--tolerance", type=float, help="the objects' solver tolerance (default: the solver's)")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     import addon
@@ -130,13 +135,12 @@ def main(argv):
     from addon.blender.runtime import RUNTIME
 
     addon.register()
-    if args.stub_solver:
-        sync.SubsurfaceSolver = StubSolver
-    solver = "a stub solver" if args.stub_solver else "the solver"
-    print(f"bench_blender: bpy {bpy.app.version_string}, {solver}, {args.updates} updates per figure (medians)")
+    real_solver = sync.SubsurfaceSolver
+    print(f"bench_blender: bpy {bpy.app.version_string}, {args.updates} updates per figure (medians)")
 
     # 1. Handler overhead, 30K vertices.
-    ob, arm, cam = scene(args.overhead_levels, None, "RENDER")
+    sync.SubsurfaceSolver = StubSolver
+    ob, arm, cam = scene(args.overhead_levels, None, "RENDER", args.tolerance)
     n_vertices = len(ob.data.vertices)
     ob.waxwork.enabled = False
     bpy.context.view_layer.update()
@@ -149,7 +153,7 @@ def main(argv):
     irradiance = [s["ms_irradiance"] / 1000 for s in stats]
     overhead = [s["ms_overhead"] / 1000 for s in stats]
     handler_minus_solve = [h - s for h, s in zip(clock.seconds, solve, strict=True)]
-    print(f"overhead mesh: {n_vertices} vertices, {stats[-1]['triangles']} triangles, mode render")
+    print(f"overhead mesh: {n_vertices} vertices, {stats[-1]['triangles']} triangles, stub solver")
     print(f"  Blender's own evaluation per pose (Waxwork off): {ms(baseline):.1f} ms")
     print(f"  update wall time with Waxwork: {ms(walls):.1f} ms")
     print(f"  handler minus solve: {ms(handler_minus_solve):.1f} ms")
@@ -171,15 +175,19 @@ def main(argv):
     )
 
     # 2. Update rate, 30K triangles.
+    if not args.stub_solver:
+        sync.SubsurfaceSolver = real_solver
     for mode in args.modes:
-        ob, arm, _ = scene(args.rate_levels, args.rate_triangles, mode)
+        ob, arm, _ = scene(args.rate_levels, args.rate_triangles, mode, args.tolerance)
         t = time.perf_counter()
         bpy.context.view_layer.update()
         first = time.perf_counter() - t
         walls, stats = pose_updates(ob, arm, args.updates, RUNTIME)
         state = RUNTIME.find(ob.session_uid)
+        solver = "stub solver" if args.stub_solver else f"tolerance {ob.waxwork.tolerance:g}"
         print(
-            f"rate mesh: {state.stats['triangles']} triangles, mode {mode.lower()}: first solve {first:.2f} s, "
+            f"rate mesh: {state.stats['triangles']} triangles, {solver}, mode {mode.lower()}: "
+            f"first solve {first:.2f} s, "
             f"then {1.0 / statistics.median(walls):.2f} updates/s (median update {ms(walls):.0f} ms, "
             f"solve {ms([s['ms_solve'] / 1000 for s in stats]):.0f} ms, links {state.stats.get('links', 0):,})"
         )

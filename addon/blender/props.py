@@ -13,8 +13,9 @@ from bpy.props import (
     PointerProperty,
 )
 
-from ..solver import DEFAULT_TOLERANCE, PRESETS, Material
+from ..solver import PRESETS, Material
 from ..solver.materials import PRESET_ETA
+from ..solver.subsurface import DEFAULT_TOLERANCE
 
 PRESET_ITEMS = [
     (name, name.capitalize(), f"Jensen et al. 2001, measured {name} (coefficients in 1/mm, eta {PRESET_ETA})")
@@ -148,9 +149,14 @@ class WaxworkObjectSettings(bpy.types.PropertyGroup):
         name="Hierarchy",
         description="Hierarchy of elements the solver links",
         items=[
-            ("AUTO", "Automatic", "Let the solver choose (subdivision structure when the mesh comes from one)"),
-            ("CLUSTERS", "Clusters", "Clusters of faces built bottom-up"),
-            ("SUBDIVISION", "Subdivision", "The subdivision structure of the mesh"),
+            ("AUTO", "Automatic", "Let the solver choose (face clusters over the mesh that is rendered)"),
+            ("CLUSTERS", "Clusters", "A tree of face clusters over the mesh that is rendered"),
+            (
+                "SUBDIVISION",
+                "Subdivision",
+                "Butterfly subdivision below the mesh, with clusters above: for coarse meshes, "
+                "solves a smoother, finer surface",
+            ),
         ],
         default="AUTO",
         update=_request_update,
