@@ -63,16 +63,10 @@ def is_relevant(depsgraph):
 
 
 def translucent_objects(depsgraph):
-    """Evaluated translucent mesh objects visible in ``depsgraph`` (instances
-    share their original's colours and are left out)."""
-    found = []
-    for inst in depsgraph.object_instances:
-        if inst.is_instance:
-            continue
-        ob = inst.object
-        if ob.type == "MESH" and ob.original.waxwork.enabled:
-            found.append(ob)
-    return found
+    """Evaluated translucent mesh objects visible in ``depsgraph``
+    (``depsgraph.objects`` leaves out hidden objects, and instances, which
+    share their original's colours)."""
+    return [ob for ob in depsgraph.objects if ob.type == "MESH" and ob.original.waxwork.enabled]
 
 
 def polar_stretch(matrix):
