@@ -122,7 +122,7 @@ def ms(seconds):
 def main(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--updates", type=int, default=10)
-    parser.add_argument("--modes", nargs="+", default=["RENDER", "INCREMENTAL"])
+    parser.add_argument("--modes", nargs="*", default=["RENDER", "INCREMENTAL"], help="none: skip part 2")
     parser.add_argument("--overhead-levels", type=int, default=3, help="Suzanne levels for the 30K-vertex mesh")
     parser.add_argument("--rate-levels", type=int, default=3)
     parser.add_argument("--rate-triangles", type=int, default=30000)
@@ -162,6 +162,12 @@ def main(argv):
     )
     print(f"  solve (update_geometry + vertex_radiosity): {ms(solve):.1f} ms")
     print(f"  re-evaluation after the write: {ms(walls) - ms(baseline) - ms(clock.seconds):.1f} ms")
+    ob.waxwork.use_self_shadowing = False
+    bpy.context.view_layer.update()
+    _, stats = pose_updates(ob, arm, args.updates, RUNTIME)
+    print(f"  lights without shadow maps: {ms([s['ms_irradiance'] / 1000 for s in stats]):.1f} ms")
+    ob.waxwork.use_self_shadowing = True
+    bpy.context.view_layer.update()
     solves_before = RUNTIME.counters["solves"]
     with HandlerClock(sync) as clock:
         for i in range(args.updates):

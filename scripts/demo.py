@@ -112,18 +112,18 @@ def build(levels, frames, resolution, engine):
     bpy.context.view_layer.objects.active = heads[0][0]
     bpy.ops.waxwork.make_translucent()
     back = bpy.data.objects.new("Back Light", bpy.data.lights.new("Back Light", "POINT"))
-    back.data.energy = 1500.0
+    back.data.energy = 2500.0
     back.data.shadow_soft_size = 0.2
     back.location = (0.0, 3.0, 0.8)
     fill = bpy.data.objects.new("Fill Light", bpy.data.lights.new("Fill Light", "AREA"))
-    fill.data.energy = 60.0
-    fill.data.size = 2.0
-    fill.location = (0.0, -5.0, 3.0)
-    fill.rotation_euler = (math.radians(60), 0.0, 0.0)
+    fill.data.energy = 250.0
+    fill.data.size = 3.0
+    fill.location = (-3.0, -5.0, 3.0)
+    fill.rotation_euler = (math.radians(55), 0.0, math.radians(-30))
     cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    cam.location = (0.0, -9.0, 0.4)
-    cam.rotation_euler = (math.radians(88), 0.0, 0.0)
-    cam.data.lens = 40
+    cam.location = (0.0, -8.0, 0.3)
+    cam.rotation_euler = (math.radians(89), 0.0, 0.0)
+    cam.data.lens = 45
     for ob in (back, fill, cam):
         scene.collection.objects.link(ob)
     scene.camera = cam
