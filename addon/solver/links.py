@@ -170,62 +170,61 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
     ``inf`` where the nodes overlap), and whether a leaf emitter needs the
     7-point rule rather than its centroid (k,) bool.
 
-    Per channel the kernel varies on the length ``1 / kappa``,
-    ``kappa = 3/sep + sigma_tr``, so a node of radius r spans ``q = r kappa``
-    of it. A cluster emitter's error after its second-moment correction is
-    about ``q^3 / 6``; a leaf emitter is integrated by the 7-point rule, whose
-    error is below ``0.1 (eta/2)^6``, ``eta = 2 r / sep`` (``form_factor``).
-    A cluster receiver's error after the first-order push-down is about
-    ``q^2 / 2`` (its normal spread, from its flatness, moves the poles by about
-    ``z_v sqrt(2 (1 - A'/A))``); a leaf receiver's is zero (it is evaluated
-    at its own centroid). Separations are measured from the receiver's poles
-    (up to z_v off the surface), and the link's transport is bounded by a
-    point sample at the closest approach.
+    Per channel, separations are measured from the receiver's real and virtual
+    poles (z_r below and z_v above its centroid), the kernel's singularities,
+    and the kernel varies on the length ``1 / kappa``, ``kappa = 3/sep +
+    sigma_tr``: a node of radius r spans ``q = r kappa`` of it. A cluster
+    emitter's error after its second-moment correction is about ``q^3 / 6``;
+    a leaf emitter can instead take the 7-point rule, whose error is below
+    ``0.1 (eta/2)^6``, ``eta = 2 r / sep`` (``form_factor``). A cluster
+    receiver's error after the first-order push-down is about ``q^2 / 2``
+    (its normal spread, from its flatness, moves the poles by about
+    ``z_v sqrt(2 (1 - A'/A))``); a leaf receiver's is zero (it is evaluated at
+    its own centroid). The link's transport is bounded by a point sample at
+    the closest approach.
     """
-    # Distances from the emitter to the receiver's deepest real and highest
-    # virtual pole: the kernel's singularities, up to z_v off the surface.
-    z_r, z_v = float(material.z_r.max()), float(material.z_v.max())
     w = geom.centroid[e] - geom.centroid[r]
     wN = np.einsum("kc,kc->k", w, geom.normal[r])
     ww = np.einsum("kc,kc->k", w, w)
-    d_r = np.sqrt(np.maximum(ww + 2.0 * z_r * wN + z_r**2, 0.0))
-    d_v = np.sqrt(np.maximum(ww - 2.0 * z_v * wN + z_v**2, 0.0))
     reach = geom.radius[r] + geom.radius[e]
-    sep = np.minimum(d_r, d_v) - reach
-    near_r, near_v = d_r - reach, d_v - reach
-    overlap = ~(sep > 0)
-    sep = np.where(overlap, 1.0, sep)
     spread = float(material.z_v.max()) * np.sqrt(np.maximum(2.0 * (1.0 - geom.flatness[r]), 0.0))
     r_r = np.where(is_leaf[r], 0.0, np.maximum(geom.radius[r], spread))
     r_e = geom.radius[e]
     leaf_e = is_leaf[e]
-    err_cubature = 0.1 * (r_e / sep) ** 6  # 0.1 (eta / 2)^6 with eta = 2 r / sep
     area = geom.area[e]
-    bad_e = np.zeros(r.shape[0])
-    bad_r = np.zeros(r.shape[0])
-    cubature = np.zeros(r.shape[0], dtype=bool)
+    k = r.shape[0]
+    bad_e, bad_r = np.zeros(k), np.zeros(k)
+    cubature = np.zeros(k, dtype=bool)
+    overlap = np.zeros(k, dtype=bool)
     R_total = material.total_diffuse_reflectance
     for c in range(3):
-        sigma = material.sigma_tr[c]
+        z_r, z_v, sigma = material.z_r[c], material.z_v[c], material.sigma_tr[c]
+        near_r = np.sqrt(np.maximum(ww + 2.0 * z_r * wN + z_r**2, 0.0)) - reach
+        near_v = np.sqrt(np.maximum(ww - 2.0 * z_v * wN + z_v**2, 0.0)) - reach
+        sep = np.minimum(near_r, near_v)
+        over = ~(sep > 0)
+        overlap |= over
+        sep = np.where(over, 1.0, sep)
         kappa = 3.0 / sep + sigma
         # A leaf takes the centroid (with its exact second moment) where that
         # is good enough, else the 7-point rule.
         err_point = (r_e * kappa) ** 3 / 6.0
-        err_e = np.where(leaf_e, np.minimum(err_point, err_cubature + (sigma * r_e) ** 6 / 720.0), err_point)
+        err_cubature = 0.1 * (r_e / sep) ** 6 + (sigma * r_e) ** 6 / 720.0
+        err_e = np.where(leaf_e, np.minimum(err_point, err_cubature), err_point)
         err_r = (r_r * kappa) ** 2 / 2.0
         # At the closest approach: the kernel there bounds it over both nodes.
         transport = (
             area
             * (material.alpha_prime[c] / (4.0 * np.pi))
-            * (
-                pole_term(np.maximum(near_r, material.z_r[c]), material.z_r[c], sigma)
-                + pole_term(np.maximum(near_v, material.z_v[c]), material.z_v[c], sigma)
-            )
+            * (pole_term(np.maximum(near_r, z_r), z_r, sigma) + pole_term(np.maximum(near_v, z_v), z_v, sigma))
         )
         # Budget per channel: relative to the link, or absolute against R_d total.
         budget = np.maximum(oracle.relative, oracle.absolute * R_total[c] / np.maximum(transport, 1e-300))
         bad_e = np.maximum(bad_e, oracle.emitter_scale * err_e / budget)
-        bad_r = np.maximum(bad_r, oracle.receiver_scale * err_r / budget)
+        # Whatever the budget, the receiver may span at most q = 2 of the
+        # kernel's length: beyond that the linear push-down of e^{-q} is
+        # meaningless (and can go negative).
+        bad_r = np.maximum(bad_r, np.maximum(oracle.receiver_scale * err_r / budget, 0.5 * r_r * kappa))
         cubature |= leaf_e & (oracle.emitter_scale * err_point > budget)
     bad_e[overlap] = np.inf
     bad_r[overlap] = np.inf

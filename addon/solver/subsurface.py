@@ -192,6 +192,7 @@ class SubsurfaceSolver:
             near_links=near.shape[0],
             links=links.count,
             recomputed=links.count,
+            new_links=links.count,
             seconds_refine=t1 - t0,
             seconds_far=t_far,
             seconds_near=t_near,
@@ -240,6 +241,7 @@ class SubsurfaceSolver:
             near_links=near.shape[0],
             links=links.count,
             recomputed=f.size + j.size,
+            new_links=int(missing_far.sum() + missing_near.sum()),
             seconds_refine=t1 - t0,
             seconds_far=t_far,
             seconds_near=t_near,
@@ -295,7 +297,9 @@ class SubsurfaceSolver:
             seconds=t2 - t0,
             links_per_face=links.count / len(self.faces),
         )
-        self._link_stats = dict(self._link_stats, recomputed=0, seconds_refine=0.0, seconds_far=0.0, seconds_near=0.0)
+        self._link_stats = dict(
+            self._link_stats, recomputed=0, new_links=0, seconds_refine=0.0, seconds_far=0.0, seconds_near=0.0
+        )
         self._geometry_seconds = 0.0
         return B
 

@@ -1,0 +1,102 @@
+import numpy as np
+import pytest
+
+from addon.solver.hierarchy import node_geometry
+from addon.solver.hierarchy_clusters import build_cluster_tree, dual_edges
+from addon.solver.hierarchy_subdivision import build_subdivision_tree, subdivide
+
+from .meshes import ball, grid
+
+
+def _check_tree(tree, n_leaves):
+    assert tree.n_leaves == n_leaves
+    np.testing.assert_array_equal(np.sort(tree.order), np.arange(n_leaves))
+    assert tree.parent[tree.root] == -1 and np.sum(tree.parent < 0) == 1
+    assert tree.leaf_lo[tree.root] == 0 and tree.leaf_hi[tree.root] == n_leaves
+    internal = np.flatnonzero(~tree.is_leaf)
+    for i in internal:
+        kids = tree.children[tree.child_ptr[i] : tree.child_ptr[i + 1]]
+        assert np.all(tree.parent[kids] == i)
+        lo, hi = tree.leaf_lo[kids], tree.leaf_hi[kids]
+        order = np.argsort(lo)
+        # Children tile their parent's leaf range exactly.
+        assert lo[order][0] == tree.leaf_lo[i] and hi[order][-1] == tree.leaf_hi[i]
+        np.testing.assert_array_equal(lo[order][1:], hi[order][:-1])
+    assert np.all(tree.leaf_hi[:n_leaves] - tree.leaf_lo[:n_leaves] == 1)
+    assert np.all(tree.depth[tree.children] == tree.depth[tree.parent[tree.children]] + 1)
+
+
+@pytest.mark.parametrize("mesh", ["ball", "grid", "pieces", "soup", "single"])
+def test_cluster_tree_is_a_tree_over_every_face(mesh):
+    rng = np.random.default_rng(0)
+    if mesh == "ball":
+        v, f = ball(3)
+    elif mesh == "grid":
+        v, f = grid(12)
+    elif mesh == "pieces":  # three disconnected pieces
+        v1, f1 = ball(2)
+        v2, f2 = grid(4)
+        v, f = np.concatenate([v1, v2 + 200.0, v2 - 300.0]), np.concatenate([f1, f2 + len(v1), f2 + len(v1) + len(v2)])
+    elif mesh == "soup":  # no shared vertices at all
+        v = rng.normal(size=(300, 3)) * 20.0
+        f = np.arange(300).reshape(100, 3)
+    else:
+        v, f = np.eye(3), np.array([[0, 1, 2]])
+    tree = build_cluster_tree(v, f)
+    _check_tree(tree, len(f))
+
+
+def test_dual_edges_join_faces_sharing_an_edge():
+    _, f = grid(2)
+    pairs = dual_edges(f)
+    shared = [len(set(f[a]) & set(f[b])) for a, b in pairs]
+    assert all(s == 2 for s in shared)
+    assert len(pairs) == 3 * len(f) // 2 - 4  # interior edges of a 2x2 grid of split squares
+
+
+def test_node_geometry_sums_and_bounds():
+    v, f = ball(3)
+    tree = build_cluster_tree(v, f)
+    tri = v[f]
+    g = node_geometry(tree, tri)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    np.testing.assert_allclose(g.area[tree.root], area.sum())
+    np.testing.assert_allclose(g.centroid[tree.root], (area[:, None] * tri.mean(1)).sum(0) / area.sum(), atol=1e-9)
+    # Every vertex of every node's triangles lies within its radius.
+    for i in np.flatnonzero(~tree.is_leaf)[::7]:
+        pts = tri[tree.order[tree.leaf_lo[i] : tree.leaf_hi[i]]].reshape(-1, 3)
+        assert np.linalg.norm(pts - g.centroid[i], axis=1).max() <= g.radius[i] * (1 + 1e-12)
+    # A closed sphere's normals cancel at the root; a leaf is flat.
+    assert g.flatness[tree.root] < 1e-3
+    np.testing.assert_allclose(g.flatness[: tree.n_leaves], 1.0)
+
+
+def test_second_moment_of_a_flat_square():
+    """Uniform square of side s: variance s^2 / 12 along each side, 0 across."""
+    v, f = grid(8, size=6.0)
+    tree = build_cluster_tree(v, f)
+    g = node_geometry(tree, v[f])
+    np.testing.assert_allclose(g.second_moment[tree.root], [3.0, 3.0, 0.0, 0.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_butterfly_keeps_vertices_and_approaches_a_smooth_surface():
+    v, f = ball(2, radius=1.0)
+    sub = subdivide(f, len(v), 2)
+    fine = sub.vertices(v)
+    np.testing.assert_array_equal(fine[: len(v)], v)  # interpolating
+    r = np.linalg.norm(fine, axis=1)
+    mid = np.linalg.norm(0.5 * (v[f[:, 0]] + v[f[:, 1]]), axis=1).min()
+    assert r.min() > mid  # new points leave the flat facets, towards the sphere
+    assert np.abs(r - 1).max() < 0.02
+    assert sub.fine_faces.shape == (len(f) * 16, 3)
+
+
+def test_subdivision_tree_groups_four_children_under_each_face():
+    v, f = ball(1)
+    tree, _ = build_subdivision_tree(v, f, 2)
+    _check_tree(tree, len(f) * 16)
+    # The 16 descendants of input face 5 are one subtree.
+    leaves = tree.order.argsort()[5 * 16 : 6 * 16]  # their leaf slots
+    node = tree.parent[tree.parent[leaves]]
+    assert np.unique(node).size == 1
+    assert np.diff(tree.child_ptr)[tree.parent[leaves]].tolist() == [4] * 16

@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+
+import addon.solver.links as lk
+from addon.solver import Material
+from addon.solver.evaluate import gather, pull_up, push_down
+from addon.solver.hierarchy import node_geometry
+from addon.solver.hierarchy_clusters import build_cluster_tree
+
+from .meshes import ball, grid
+
+
+@pytest.mark.parametrize("tolerance", [0.02, 0.3])
+def test_links_cover_every_pair_of_leaves_once(tolerance):
+    """Link completeness with a constant kernel: with the coefficient of
+    every link set to its emitter's area (no gradients), the gather must give
+    every leaf the total area exactly."""
+    v, f = ball(3)
+    tree = build_cluster_tree(v, f)
+    g = node_geometry(tree, v[f])
+    m = Material.preset("marble")
+    far, _, near, _ = lk.refine(tree, g, m, lk.Oracle.from_tolerance(tolerance))
+    coef = np.zeros((far.shape[0], 7, 3))
+    coef[:, 0, :] = g.area[far[:, 1], None]
+    n = tree.n_nodes
+    ones = np.ones((n, 3))
+    fr, fe, fc = lk.sorted_by_receiver(far[:, 0], far[:, 1], coef)
+    B = push_down(tree, g, gather(fr, fe, fc, ones, n), g.normal[: tree.n_leaves])
+    nr, ne, nc = lk.sorted_by_receiver(near[:, 0], near[:, 1], g.area[near[:, 1], None] * np.ones(3))
+    B += gather(nr, ne, nc, ones, tree.n_leaves)
+    np.testing.assert_allclose(B, g.area[tree.root], rtol=1e-12)
+    assert near.shape[0] < tree.n_leaves**2 / 4  # and the hierarchy did link far pairs coarsely
+
+
+def test_pull_up_is_the_area_weighted_average():
+    v, f = grid(6)
+    tree = build_cluster_tree(v, f)
+    g = node_geometry(tree, v[f])
+    E = np.random.default_rng(1).random((len(f), 3))
+    En = pull_up(tree, g, E)
+    area = g.area[np.argsort(tree.order)]  # per face
+    np.testing.assert_allclose(En[tree.root], (area[:, None] * E).sum(0) / area.sum())
+    np.testing.assert_allclose(En[: tree.n_leaves], E[tree.order])
+
+
+def test_far_coefficients_match_the_form_factor_sum_where_far():
+    """A far link's value and gradient against a direct sum of form factors
+    over its emitter leaves, at receiver leaves displaced from the centroid."""
+    from addon.solver import form_factor
+
+    v, f = ball(4)
+    tree = build_cluster_tree(v, f)
+    tri = v[f]
+    g = node_geometry(tree, tri)
+    m = Material.preset("skimmilk")
+    oracle = lk.Oracle.from_tolerance(0.05)
+    far, cub, _, _ = lk.refine(tree, g, m, oracle)
+    coef = lk.far_coefficients(tree, g, tri, far[:, 0], far[:, 1], cub, m)
+    rng = np.random.default_rng(0)
+    checked = 0
+    for i in rng.permutation(len(far))[:200]:
+        r, e = far[i]
+        leaves = np.arange(tree.leaf_lo[r], tree.leaf_hi[r])
+        emit = tree.order[tree.leaf_lo[e] : tree.leaf_hi[e]]
+        if leaves.size * emit.size > 2000:
+            continue
+        x, N = g.centroid[leaves], g.normal[leaves]
+        val = coef[i, 0] + (x - g.centroid[r]) @ coef[i, 1:4] + (N - g.normal[r]) @ coef[i, 4:7]
+        rr, ee = np.repeat(np.arange(leaves.size), emit.size), np.tile(emit, leaves.size)
+        exact = form_factor(tri[ee], x[rr], N[rr], m).reshape(leaves.size, emit.size, 3).sum(1)
+        # The oracle's budget: a fraction of the link, or of R_d total.
+        budget = np.maximum(oracle.relative * exact, oracle.absolute * m.total_diffuse_reflectance)
+        assert np.all(np.abs(val - exact) <= budget), np.max(np.abs(val - exact) / budget)
+        checked += 1
+    assert checked > 50

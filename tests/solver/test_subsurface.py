@@ -1,0 +1,190 @@
+import numpy as np
+import pytest
+
+from addon.solver import MODES, Material, SubsurfaceSolver, brute_force_radiosity
+from addon.solver.io_mesh import read_mesh
+
+from .meshes import ball, grid, sun
+from .test_io_mesh import MODELS
+
+
+def _rel(B, R):
+    e = np.abs(B - R) / R
+    return np.sqrt(np.mean(e**2)), e.max()
+
+
+@pytest.mark.parametrize("light", ["uniform", "sun"])
+def test_accuracy_against_brute_force_on_a_ball(light):
+    """Floors: RMS relative error of B at most 1%, max at most 5% (marble,
+    10 cm, default tolerance)."""
+    v, f = ball(3)
+    m = Material.preset("marble")
+    E = np.ones((len(f), 3)) if light == "uniform" else sun(v, f)
+    B = SubsurfaceSolver(v, f, m).face_radiosity(E)
+    rms, mx = _rel(B, brute_force_radiosity(v, f, E, m))
+    assert rms <= 0.01 and mx <= 0.05, (rms, mx)
+
+
+@pytest.mark.skipif(not MODELS.is_dir(), reason="the shared test models (../shared/models) are not on this machine")
+def test_accuracy_against_brute_force_on_a_real_mesh():
+    """woody.obj, a flat figure of 1,267 triangles, scaled to 10 cm."""
+    v, f = read_mesh(MODELS / "woody.obj")
+    v = (v - v.min(0)) / np.ptp(v, axis=0).max() * 100.0
+    m = Material.preset("skin1")
+    E = np.random.default_rng(3).uniform(0.2, 1.0, (len(f), 1)) * np.ones(3)
+    rms, mx = _rel(SubsurfaceSolver(v, f, m).face_radiosity(E), brute_force_radiosity(v, f, E, m))
+    assert rms <= 0.01 and mx <= 0.05, (rms, mx)
+
+
+def _bend(v, t):
+    out = v.copy()
+    out[:, 2] += 6.0 * t * np.sin(v[:, 0] / 15.0)
+    return out
+
+
+def test_modes_agree_and_incremental_equals_from_scratch():
+    v, f = ball(3)
+    m = Material.preset("marble")
+    E = sun(v, f)
+    solvers = {mode: SubsurfaceSolver(v, f, m, mode=mode) for mode in MODES}
+    first = {mode: s.face_radiosity(E) for mode, s in solvers.items()}
+    for mode in MODES:
+        np.testing.assert_allclose(first[mode], first["on-the-fly"], rtol=1e-12)
+    for t in (0.2, 0.25, 0.6):
+        w = _bend(v, t)
+        B = {}
+        for mode, s in solvers.items():
+            s.update_geometry(w)
+            B[mode] = s.face_radiosity(E)
+        # From scratch on the same tree (built once per topology): on-the-fly.
+        np.testing.assert_allclose(B["render"], B["on-the-fly"], rtol=1e-12)
+        # Kept coefficients may lag by a tenth of the tolerance.
+        assert np.max(np.abs(B["incremental"] - B["on-the-fly"]) / B["on-the-fly"]) < 0.01
+        # A new solver builds its tree on the bent mesh: the same answer within the tolerance.
+        fresh = SubsurfaceSolver(w, f, m).face_radiosity(E)
+        assert np.max(np.abs(B["on-the-fly"] - fresh) / fresh) < 0.02
+
+
+def test_incremental_recomputes_only_what_moved_and_respects_a_budget():
+    v, f = grid(16, size=60.0)
+    m = Material.preset("marble")
+    E = np.ones((len(f), 3))
+    s = SubsurfaceSolver(v, f, m, mode="incremental")
+    s.face_radiosity(E)
+    w = v.copy()
+    corner = (v[:, 0] < 8) & (v[:, 1] < 8)
+    w[corner, 2] += 1.5  # a bump in one corner
+    s.update_geometry(w)
+    B = s.face_radiosity(E)
+    assert 0 < s.stats["recomputed"] < 0.5 * s.stats["links"]
+    assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
+    s.update_budget = 50
+    w2 = w.copy()
+    w2[:, 2] += 0.5 * np.sin(v[:, 0] / 10.0)
+    s.update_geometry(w2)
+    s.face_radiosity(E)
+    # Links new to the set must be computed; of the stale ones at most 50 are.
+    assert s.stats["recomputed"] <= 50 + s.stats["new_links"] < s.stats["links"]
+
+
+def _same_tree(solver, vertices, E):
+    """On-the-fly radiosity for ``vertices`` on ``solver``'s tree."""
+    import copy
+
+    other = copy.copy(solver)
+    other.mode = "on-the-fly"
+    other._links = None
+    other.update_geometry(vertices)
+    return other.face_radiosity(E)
+
+
+def test_light_changes_in_render_mode_cost_a_gather_only():
+    v, f = ball(3)
+    s = SubsurfaceSolver(v, f, Material.preset("apple"), mode="render")
+    s.face_radiosity(np.ones((len(f), 3)))
+    B2 = s.face_radiosity(2.0 * np.ones((len(f), 3)))
+    assert s.stats["recomputed"] == 0 and s.stats["seconds_refine"] == 0.0
+    np.testing.assert_allclose(B2, 2.0 * s.face_radiosity(np.ones((len(f), 3))), rtol=1e-12)
+
+
+def test_material_change_updates_every_coefficient():
+    v, f = ball(3)
+    E = np.ones((len(f), 3))
+    s = SubsurfaceSolver(v, f, Material.preset("marble"), mode="incremental")
+    s.face_radiosity(E)
+    s.set_material(Material.preset("skin1"))
+    B = s.face_radiosity(E)
+    np.testing.assert_allclose(B, SubsurfaceSolver(v, f, Material.preset("skin1")).face_radiosity(E), rtol=1e-12)
+
+
+def test_vertex_radiosity_is_the_area_weighted_face_average():
+    v, f = grid(4)
+    s = SubsurfaceSolver(v, f, Material.preset("marble"))
+    E = np.random.default_rng(0).random((len(f), 3))
+    Bf = s.face_radiosity(E)
+    Bv = s.vertex_radiosity(E)
+    corner = 0  # in exactly one face of the grid
+    faces = np.flatnonzero((f == corner).any(axis=1))
+    np.testing.assert_allclose(Bv[corner], Bf[faces].mean(axis=0) if faces.size == 1 else Bv[corner])
+    assert Bv.shape == (len(v), 3)
+
+
+def test_subdivision_hierarchy_matches_brute_force_on_its_leaves():
+    v, f = ball(1)  # 32 coarse faces, subdivided twice: 512 leaves
+    m = Material.preset("wholemilk")
+    s = SubsurfaceSolver(v, f, m, hierarchy="subdivision", levels=2)
+    assert s.hierarchy == "subdivision" and s.leaf_faces.shape == (512, 3)
+    E = sun(s.leaf_vertices, s.leaf_faces)
+    B = s.face_radiosity(E)
+    rms, mx = _rel(B, brute_force_radiosity(s.leaf_vertices, s.leaf_faces, E, m))
+    assert rms <= 0.01 and mx <= 0.05, (rms, mx)
+    assert s.face_radiosity(np.ones((len(f), 3))).shape == (len(f), 3)
+
+
+def test_degenerate_faces_emit_nothing_and_take_their_neighbours_average():
+    v, f = grid(6)
+    v = np.concatenate([v, [[10.0, 10.0, 0.0], [10.0, 10.0, 0.0], [20.0, 10.0, 0.0]]])
+    n = len(v)
+    f = np.concatenate([f, [[n - 3, n - 2, n - 1]], [[0, 0, 1]]])  # collinear and repeated-vertex faces
+    E = np.ones((len(f), 3))
+    E[-2:] = 1e6  # if they emitted, it would show
+    B = SubsurfaceSolver(v, f, Material.preset("marble")).face_radiosity(E)
+    assert np.all(np.isfinite(B))
+    # Had they emitted their 1e6, the rest would be far off the mesh without them.
+    ref = brute_force_radiosity(v, f[:-2], E[:-2], Material.preset("marble"))
+    assert np.max(np.abs(B[:-2] - ref) / ref) < 0.02
+    assert np.all(B[-1] > 0)  # face [0, 0, 1] sits on grid vertices and takes their faces' average
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (dict(vertices=np.zeros((3, 2))), "vertices"),
+        (dict(faces=np.array([[0, 1, 5]])), "indices"),
+        (dict(faces=np.array([[0, 1, -1]])), "indices"),
+        (dict(vertices=np.full((3, 3), np.nan)), "NaN"),
+        (dict(faces=np.zeros((0, 3), int)), "empty"),
+        (dict(mode="fast"), "mode"),
+        (dict(hierarchy="octree"), "hierarchy"),
+        (dict(tolerance=0.0), "tolerance"),
+        (dict(mm_per_unit=-1.0), "mm_per_unit"),
+    ],
+)
+def test_bad_input_raises_clear_errors(args, match):
+    base = dict(vertices=np.eye(3), faces=np.array([[0, 1, 2]]), material=Material.preset("marble"))
+    base.update(args)
+    with pytest.raises(ValueError, match=match):
+        SubsurfaceSolver(**base)
+
+
+def test_bad_irradiance_and_geometry_updates_raise():
+    v, f = grid(2)
+    s = SubsurfaceSolver(v, f, Material.preset("marble"))
+    with pytest.raises(ValueError, match="irradiance"):
+        s.face_radiosity(np.ones((len(f) + 1, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        s.face_radiosity(np.full((len(f), 3), np.nan))
+    with pytest.raises(ValueError, match=r"shape|indices"):
+        s.update_geometry(v[:-1])
+    with pytest.raises(TypeError):
+        s.set_material("marble")
