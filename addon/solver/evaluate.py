@@ -36,6 +36,15 @@ def gather(recv, emit, coef, E_node, n_nodes):
     return out
 
 
+def gather_unsorted(recv, emit, coef, E_node, n_nodes):
+    """``gather`` for links in any order (one bincount per column): cheaper
+    than sorting a link set that is used once (on-the-fly mode)."""
+    vals = coef * (E_node[emit][:, None, :] if coef.ndim == 3 else E_node[emit])
+    flat = vals.reshape(vals.shape[0], -1)
+    out = np.stack([np.bincount(recv, weights=flat[:, j], minlength=n_nodes) for j in range(flat.shape[1])], axis=1)
+    return out.reshape((n_nodes, *vals.shape[1:]))
+
+
 def push_down(tree, geom, acc, leaf_normal):
     """Radiosity at every leaf (L, 3) from the far-link sums at nodes
     ``acc`` (n, 7, 3) (value, position gradient, normal gradient).

@@ -221,10 +221,10 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
         # Budget per channel: relative to the link, or absolute against R_d total.
         budget = np.maximum(oracle.relative, oracle.absolute * R_total[c] / np.maximum(transport, 1e-300))
         bad_e = np.maximum(bad_e, oracle.emitter_scale * err_e / budget)
-        # Whatever the budget, the receiver may span at most q = 2 of the
+        # Whatever the budget, the receiver may span at most q = 3 of the
         # kernel's length: beyond that the linear push-down of e^{-q} is
         # meaningless (and can go negative).
-        bad_r = np.maximum(bad_r, np.maximum(oracle.receiver_scale * err_r / budget, 0.5 * r_r * kappa))
+        bad_r = np.maximum(bad_r, np.maximum(oracle.receiver_scale * err_r / budget, 0.33 * r_r * kappa))
         cubature |= leaf_e & (oracle.emitter_scale * err_point > budget)
     bad_e[overlap] = np.inf
     bad_r[overlap] = np.inf

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from . import links as lk
-from .evaluate import gather, pull_up, push_down
+from .evaluate import gather, gather_unsorted, pull_up, push_down
 from .hierarchy import node_geometry
 from .hierarchy_clusters import build_cluster_tree
 from .hierarchy_subdivision import build_subdivision_tree, levels_for
@@ -68,6 +68,10 @@ class SubsurfaceSolver:
         candidates tested, recomputed coefficients, seconds per phase.
     update_budget : int or None
         Incremental mode: most coefficients recomputed per update.
+    near_field : {"form factor", "point"}
+        How near links are integrated: the semi-analytic form factor, or (for
+        comparison, as in the paper's Table 5) one point sample at the
+        emitter's centroid with its second-moment correction.
     """
 
     def __init__(
@@ -100,6 +104,7 @@ class SubsurfaceSolver:
         self.oracle = lk.Oracle.from_tolerance(tolerance)
         self.mode = mode
         self.update_budget = None
+        self.near_field = "form factor"
         self.stats = {}
         t = time.perf_counter()
         vmm = self.vertices * mm_per_unit
@@ -168,15 +173,21 @@ class SubsurfaceSolver:
             self.tree, self.geom, self._triangles_mm, far[:, 0], far[:, 1], cubature, self.material
         )
         t1 = time.perf_counter()
-        near_coef = lk.near_coefficients(
-            self.tree,
-            self._triangles_mm,
-            self.geom,
-            near[:, 0],
-            near[:, 1],
-            self.material,
-            self.oracle.form_factor_tolerance,
-        )
+        if self.near_field == "point":
+            point = np.zeros(near.shape[0], dtype=bool)
+            near_coef = lk.far_coefficients(
+                self.tree, self.geom, self._triangles_mm, near[:, 0], near[:, 1], point, self.material
+            )[:, 0]
+        else:
+            near_coef = lk.near_coefficients(
+                self.tree,
+                self._triangles_mm,
+                self.geom,
+                near[:, 0],
+                near[:, 1],
+                self.material,
+                self.oracle.form_factor_tolerance,
+            )
         return far_coef, near_coef, t1 - t0, time.perf_counter() - t1
 
     def _link(self):
@@ -307,11 +318,17 @@ class SubsurfaceSolver:
         E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
         n, L = self.tree.n_nodes, self.tree.n_leaves
         E_node = pull_up(self.tree, self.geom, E_leaf)
-        g = self._gather_plan(links)
-        # Leaf receivers need only the value; clusters also their gradients.
-        acc = gather(g["c_recv"], g["c_emit"], g["c_coef"], E_node, n)
-        B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal)
-        B_leaf += gather(g["l_recv"], g["l_emit"], g["l_coef"], E_node, L)
+        if self.mode == "on-the-fly":
+            # Used once: no regrouping.
+            acc = gather_unsorted(links.far_recv, links.far_emit, links.far_coef, E_node, n)
+            B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal)
+            B_leaf += gather_unsorted(links.near_recv, links.near_emit, links.near_coef, E_node, L)
+        else:
+            g = self._gather_plan(links)
+            # Leaf receivers need only the value; clusters also their gradients.
+            acc = gather(g["c_recv"], g["c_emit"], g["c_coef"], E_node, n)
+            B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal)
+            B_leaf += gather(g["l_recv"], g["l_emit"], g["l_coef"], E_node, L)
         self._B_leaf = B_leaf
         if per_leaf:
             return np.maximum(B_leaf[self._slot], 0.0)

@@ -1,0 +1,288 @@
+"""Hierarchical-solver benchmark: the paper's Table 3 side by side (links, time
+per mode, memory), error against brute force, time against error, the speed-up
+over brute force and over point sampling by object scale (the paper's Table
+5), and the scaling exponents. Marble, objects of about 10 cm.
+
+    .venv/bin/python scripts/bench_solver.py [--quick] [--write]
+
+``--write`` replaces the solver section of docs/benchmarks.md and its plots.
+Brute-force answers are cached in .cache/ (they take minutes).
+"""
+
+import argparse
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from addon.solver import Material, SubsurfaceSolver, brute_force_radiosity  # noqa: E402
+from addon.solver.io_mesh import read_mesh, sphere  # noqa: E402
+from addon.solver.mesh import face_geometry  # noqa: E402
+
+MODELS = ROOT.parent / "shared" / "models"
+CACHE = ROOT / ".cache"
+MARK_BEGIN = "<!-- bench_solver:begin -->"
+MARK_END = "<!-- bench_solver:end -->"
+MARBLE = Material.preset("marble")
+
+
+def scaled(v, size_mm=100.0):
+    return (v - v.min(axis=0)) / np.ptp(v, axis=0).max() * size_mm
+
+
+def lighting(v, f):
+    """A sun from above-front plus 10% sky, per face (the benchmark's light)."""
+    _, _, n, _ = face_geometry(v, f)
+    d = np.array([0.3, 0.5, -0.8]) / np.linalg.norm([0.3, 0.5, -0.8])
+    return (np.maximum(0.0, n @ -d) + 0.1)[:, None] * np.ones(3)
+
+
+def wobble(v, t, amplitude=0.5):
+    """One frame of a whole-mesh deformation: every vertex moves (mm)."""
+    c = v - v.mean(axis=0)
+    return v + amplitude * np.sin(c[:, [1, 2, 0]] / 12.0 + t)
+
+
+def reference(name, v, f, E, receivers, material=MARBLE, tag=""):
+    CACHE.mkdir(exist_ok=True)
+    path = CACHE / f"bf_{name}_{len(f)}_{len(receivers)}{tag}.npy"
+    if path.exists():
+        return np.load(path), None
+    t = time.perf_counter()
+    B = brute_force_radiosity(v, f, E, material, receivers=receivers)
+    seconds = time.perf_counter() - t
+    np.save(path, B)
+    return B, seconds
+
+
+def errors(B, R):
+    e = np.abs(B - R) / R
+    return float(np.sqrt(np.mean(e**2))), float(e.max())
+
+
+def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "incremental", "render")):
+    """Seconds per mode: on-the-fly solve, incremental solve after a whole-mesh
+    deformation, render (a new irradiance). Also links and memory."""
+    kw = {} if tolerance is None else {"tolerance": tolerance}
+    out = {}
+    w = wobble(v, 0.0)
+    w2 = wobble(v, 0.3)
+    if "on-the-fly" in modes:
+        s = SubsurfaceSolver(v, f, material, mode="on-the-fly", **kw)
+        tracemalloc.start()
+        t = time.perf_counter()
+        B = s.face_radiosity(E)
+        out["on-the-fly"] = time.perf_counter() - t
+        out["peak_MB"] = tracemalloc.get_traced_memory()[1] / 1e6
+        tracemalloc.stop()
+        out["B"], out["stats"] = B, dict(s.stats)
+    if "incremental" in modes:
+        s = SubsurfaceSolver(w, f, material, mode="incremental", **kw)
+        s.face_radiosity(E)
+        t = time.perf_counter()
+        s.update_geometry(w2)
+        s.face_radiosity(E)
+        out["incremental"] = time.perf_counter() - t
+        out["incremental_recomputed"] = s.stats["recomputed"] / max(s.stats["links"], 1)
+    if "render" in modes:
+        s = SubsurfaceSolver(v, f, material, mode="render", **kw)
+        s.face_radiosity(E)
+        best = np.inf
+        for k in range(3):
+            t = time.perf_counter()
+            s.face_radiosity(E * (1.0 + 0.1 * k))
+            best = min(best, time.perf_counter() - t)
+        out["render"] = best
+        links = s._links
+        out["links_MB"] = (
+            sum(
+                a.nbytes
+                for a in (
+                    links.far_recv,
+                    links.far_emit,
+                    links.far_coef,
+                    links.near_recv,
+                    links.near_emit,
+                    links.near_coef,
+                )
+            )
+            / 1e6
+        )
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="skip the 130K meshes and the scale sweep")
+    ap.add_argument("--write", action="store_true")
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    lines = []
+
+    def out(s=""):
+        print(s, flush=True)
+        lines.append(s)
+
+    # 1. Table 3: spheres (8 4^k triangles) and the test models, 10 cm, marble.
+    cases = [(f"sphere-{8 * 4**k}", *sphere(k, 50.0)) for k in (4, 5, 6) + (() if args.quick else (7,))]
+    for name in ("woody.obj", "spot.obj", "cheburashka.obj") + (() if args.quick else ("stanford-bunny.obj",)):
+        if (MODELS / name).exists():
+            v, f = read_mesh(MODELS / name)
+            cases.append((name.split(".")[0], scaled(v), f))
+    cases.sort(key=lambda c: len(c[2]))
+    out("## Hierarchical solver: marble, objects 10 cm across, default tolerance")
+    out()
+    out("Light: a sun plus 10% sky, per face. Errors of per-face B against `brute_force_radiosity` (all faces up")
+    out("to 8K triangles, else 300 random receivers). Incremental: one frame of a whole-mesh wobble (every vertex")
+    out("moves up to 0.5 mm); render: a new irradiance. Memory: the link set, and the peak traced by tracemalloc")
+    out("during an on-the-fly solve.")
+    out()
+    out(
+        "| mesh | triangles | links | links / tri | on-the-fly ms | incremental ms (recomputed) | render ms |"
+        " links MB | peak MB | RMS err | max err | brute force s | speed-up |"
+    )
+    out("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for name, v, f in cases:
+        E = lighting(v, f)
+        big = len(f) > 140_000
+        modes = ("on-the-fly",) if big else ("on-the-fly", "incremental", "render")
+        res = timed_modes(v, f, E, modes=modes)
+        receivers = np.arange(len(f)) if len(f) <= 8200 else np.sort(rng.choice(len(f), 300, replace=False))
+        R, bf_seconds = reference(name, v, f, E, receivers)
+        rms, mx = errors(res["B"][receivers], R)
+        if bf_seconds is None:
+            bf_seconds = np.nan
+        bf_full = bf_seconds * len(f) / len(receivers)
+        st = res["stats"]
+        rows.append(
+            (name, len(f), st["links"], res["on-the-fly"], res.get("incremental", np.nan), res.get("render", np.nan))
+        )
+        inc = (
+            f"{res['incremental'] * 1e3:.0f} ({100 * res['incremental_recomputed']:.0f}%)"
+            if "incremental" in res
+            else "-"
+        )
+        ren = f"{res['render'] * 1e3:.0f}" if "render" in res else "-"
+        mb = f"{res['links_MB']:.0f}" if "links_MB" in res else "-"
+        out(
+            f"| {name} | {len(f)} | {st['links'] / 1e6:.2f}M | {st['links_per_face']:.0f} | "
+            f"{res['on-the-fly'] * 1e3:.0f} | {inc} | {ren} | {mb} | {res['peak_MB']:.0f} | {rms:.1e} | {mx:.1e} |"
+            f" {bf_full:.0f} | {bf_full / res['on-the-fly']:.0f}x |"
+        )
+    out()
+    out(
+        "Brute force: seconds for all faces (measured on the receivers computed, scaled to all of them; blank when"
+        " cached from an earlier run); speed-up: brute force over on-the-fly."
+    )
+    out()
+    spheres = [r for r in rows if r[0].startswith("sphere")]
+    if len(spheres) >= 2:
+        F = np.log([r[1] for r in spheres])
+        for label, col in (("links", 2), ("on-the-fly time", 3)):
+            slope = np.polyfit(F, np.log([r[col] for r in spheres]), 1)[0]
+            out(f"Scaling on the spheres: {label} grow as triangles^{slope:.2f}.")
+        lpt = [r[2] / r[1] for r in spheres]
+        ratios = [b / a for a, b in zip(lpt[:-1], lpt[1:], strict=True)]
+        out(f"Links per triangle per four-fold increase: {', '.join(f'{q:.2f}x' for q in ratios)} (floor: < 1.3x).")
+        out()
+
+    # 2. Time against error: a tolerance sweep on the 8K sphere (full brute force).
+    v, f = sphere(5, 50.0)
+    E = lighting(v, f)
+    R, _ = reference("sphere-8192", v, f, E, np.arange(len(f)))
+    out("## Time against error (8,192-triangle sphere, on-the-fly)")
+    out()
+    out("| tolerance | links / tri | on-the-fly ms | RMS err | max err |")
+    out("|---|---|---|---|---|")
+    sweep = []
+    for tol in (0.02, 0.05, 0.1, 0.2, 0.4):
+        s = SubsurfaceSolver(v, f, MARBLE, mode="on-the-fly", tolerance=tol)
+        t = time.perf_counter()
+        B = s.face_radiosity(E)
+        seconds = time.perf_counter() - t
+        rms, mx = errors(B, R)
+        sweep.append((tol, seconds, rms, mx))
+        out(f"| {tol} | {s.stats['links_per_face']:.0f} | {seconds * 1e3:.0f} | {rms:.1e} | {mx:.1e} |")
+    out()
+
+    # 3. Form factor against point sampling in the near field, by object scale (Table 5).
+    table5 = []
+    if not args.quick:
+        out("## Near field: form factor against point sampling, by object scale (spot, marble; Table 5)")
+        out()
+        out("Same links; near links by the semi-analytic form factor or by one point sample at the centroid.")
+        out()
+        out("| scale | on-the-fly ms (form factor) | RMS / max err | on-the-fly ms (point samples) | RMS / max err |")
+        out("|---|---|---|---|---|")
+        v0, f = read_mesh(MODELS / "spot.obj")
+        sub = np.sort(rng.choice(len(f), 300, replace=False))
+        for size in (50.0, 100.0, 200.0, 400.0, 800.0):
+            v = scaled(v0, size)
+            E = lighting(v, f)
+            R, _ = reference(f"spot{size:g}", v, f, E, sub)
+            res = []
+            for point in (False, True):
+                s = SubsurfaceSolver(v, f, MARBLE, mode="on-the-fly")
+                if point:
+                    s.near_field = "point"
+                t = time.perf_counter()
+                B = s.face_radiosity(E)
+                res.append((time.perf_counter() - t, *errors(B[sub], R)))
+            table5.append((size, res))
+            out(
+                f"| {size / 10:g} cm | {res[0][0] * 1e3:.0f} | {res[0][1]:.1e} / {res[0][2]:.1e} | "
+                f"{res[1][0] * 1e3:.0f} | {res[1][1]:.1e} / {res[1][2]:.1e} |"
+            )
+        out()
+
+    if args.write:
+        write_docs(lines, rows, sweep)
+
+
+def write_docs(lines, rows, sweep):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    img = ROOT / "docs" / "img"
+    img.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    F = [r[1] for r in rows]
+    for col, label in ((3, "on-the-fly"), (4, "incremental"), (5, "render")):
+        ax[0].loglog(F, [r[col] for r in rows], "o-", label=label)
+    ax[0].set_xlabel("triangles")
+    ax[0].set_ylabel("seconds")
+    ax[0].legend()
+    ax[0].grid(alpha=0.3, which="both")
+    ax[0].set_title("Time per solve (marble, 10 cm)")
+    ax[1].loglog([s[1] for s in sweep], [s[2] for s in sweep], "o-", label="RMS")
+    ax[1].loglog([s[1] for s in sweep], [s[3] for s in sweep], "s--", label="max")
+    for tol, sec, rms, _ in sweep:
+        ax[1].annotate(f"tol {tol}", (sec, rms), fontsize=7)
+    ax[1].set_xlabel("on-the-fly seconds (8,192 triangles)")
+    ax[1].set_ylabel("relative error of B")
+    ax[1].legend()
+    ax[1].grid(alpha=0.3, which="both")
+    ax[1].set_title("Time against error")
+    fig.tight_layout()
+    fig.savefig(img / "solver.png", dpi=110)
+    section = "\n".join([MARK_BEGIN, *lines, "![solver](img/solver.png)", MARK_END])
+    doc = ROOT / "docs" / "benchmarks.md"
+    text = doc.read_text()
+    if MARK_BEGIN in text:
+        head, rest = text.split(MARK_BEGIN, 1)
+        text = head + section + rest.split(MARK_END, 1)[1]
+    else:
+        text = text.rstrip() + "\n\n" + section + "\n"
+    doc.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
