@@ -10,6 +10,7 @@ Brute-force answers are cached in .cache/ (they take minutes).
 """
 
 import argparse
+import itertools
 import sys
 import time
 import tracemalloc
@@ -188,7 +189,7 @@ def main():
             slope = np.polyfit(F, np.log([r[col] for r in spheres]), 1)[0]
             out(f"Scaling on the spheres: {label} grow as triangles^{slope:.2f}.")
         lpt = [r[2] / r[1] for r in spheres]
-        ratios = [b / a for a, b in zip(lpt[:-1], lpt[1:], strict=True)]
+        ratios = [b / a for a, b in itertools.pairwise(lpt)]
         out(f"Links per triangle per four-fold increase: {', '.join(f'{q:.2f}x' for q in ratios)} (floor: < 1.3x).")
         out()
 

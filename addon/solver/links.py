@@ -66,6 +66,22 @@ class Oracle:
         )
 
 
+@dataclass(frozen=True)
+class SolidAngleOracle:
+    """The paper's oracle (section 5.2, after Jensen and Buhler 2002), for
+    comparison: open the receiver when the solid angle of the emitter seen from
+    the receiver's extent varies by more than ``e1``, the emitter when its
+    solid angle seen from the receiver exceeds ``e2``, and an emitter cluster
+    whose projected-area ratio A'/A is below ``flatness``. Coefficients are
+    those of the default oracle's links.
+    """
+
+    e1: float
+    e2: float
+    flatness: float = 0.5
+    form_factor_tolerance: float = 1e-3
+
+
 @dataclass
 class Links:
     """The link set of one solve.
@@ -164,6 +180,27 @@ def _open(tree, nchild, r, e, side):
     return (rep, kids) if side == "emitter" else (kids, rep)
 
 
+def _solid_angle_badness(geom, is_leaf, r, e, oracle):
+    """``link_badness`` for a ``SolidAngleOracle``: solid angles ``A / d^2``
+    of the emitter from the receiver's centroid and from its near and far
+    side."""
+    d = np.linalg.norm(geom.centroid[e] - geom.centroid[r], axis=1)
+    r_r = np.where(is_leaf[r], 0.0, geom.radius[r])
+    sep = d - geom.radius[r] - geom.radius[e]
+    overlap = ~(sep > 0)
+    A = geom.area[e]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        omega_e = np.minimum(A / sep**2, 2 * np.pi)
+        spread = A * (1.0 / np.maximum(d - r_r, 1e-300) ** 2 - 1.0 / (d + r_r) ** 2)
+    bad_e = omega_e / oracle.e2
+    flat = np.where(is_leaf[e], 1.0, geom.flatness[e])
+    bad_e = np.where(flat < oracle.flatness, np.maximum(bad_e, 2.0), bad_e)
+    bad_r = np.minimum(spread, 2 * np.pi) / oracle.e1
+    bad_e[overlap] = np.inf
+    bad_r[overlap] = np.inf
+    return bad_e, bad_r, np.zeros(r.shape[0], dtype=bool)
+
+
 def link_badness(geom, is_leaf, r, e, material, oracle):
     """How far a far link (r, e) would be over the oracle's budget, on the
     emitter side and the receiver side (k,) each (at most 1 is acceptable,
@@ -183,6 +220,8 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
     its own centroid). The link's transport is bounded by a point sample at
     the closest approach.
     """
+    if isinstance(oracle, SolidAngleOracle):
+        return _solid_angle_badness(geom, is_leaf, r, e, oracle)
     w = geom.centroid[e] - geom.centroid[r]
     wN = np.einsum("kc,kc->k", w, geom.normal[r])
     ww = np.einsum("kc,kc->k", w, w)
@@ -221,10 +260,10 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
         # Budget per channel: relative to the link, or absolute against R_d total.
         budget = np.maximum(oracle.relative, oracle.absolute * R_total[c] / np.maximum(transport, 1e-300))
         bad_e = np.maximum(bad_e, oracle.emitter_scale * err_e / budget)
-        # Whatever the budget, the receiver may span at most q = 3 of the
+        # Whatever the budget, the receiver may span at most q = 5 of the
         # kernel's length: beyond that the linear push-down of e^{-q} is
         # meaningless (and can go negative).
-        bad_r = np.maximum(bad_r, np.maximum(oracle.receiver_scale * err_r / budget, 0.33 * r_r * kappa))
+        bad_r = np.maximum(bad_r, np.maximum(oracle.receiver_scale * err_r / budget, 0.2 * r_r * kappa))
         cubature |= leaf_e & (oracle.emitter_scale * err_point > budget)
     bad_e[overlap] = np.inf
     bad_r[overlap] = np.inf
