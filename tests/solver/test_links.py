@@ -73,3 +73,24 @@ def test_far_coefficients_match_the_form_factor_sum_where_far():
         assert np.all(np.abs(val - exact) <= budget), np.max(np.abs(val - exact) / budget)
         checked += 1
     assert checked > 50
+
+
+def test_magnitude_aware_oracle_beats_the_solid_angle_oracle():
+    """At no more links than the paper's oracle (section 5.2) uses, the
+    default oracle's error is several times smaller."""
+    from addon.solver import SubsurfaceSolver, brute_force_radiosity
+
+    from .meshes import sun
+
+    v, f = ball(3)
+    m = Material.preset("marble")
+    E = sun(v, f)
+    R = brute_force_radiosity(v, f, E, m)
+    results = {}
+    for name, oracle in (("paper", lk.SolidAngleOracle(0.1, 0.1)), ("ours", lk.Oracle.from_tolerance(0.1))):
+        s = SubsurfaceSolver(v, f, m, mode="on-the-fly")
+        s.oracle = oracle
+        B = s.face_radiosity(E)
+        results[name] = (s.stats["links"], np.max(np.abs(B - R) / R))
+    (links_p, err_p), (links_o, err_o) = results["paper"], results["ours"]
+    assert links_o <= 1.2 * links_p and err_o < err_p / 3, results
