@@ -50,12 +50,10 @@ _ORDERS = (2, 3, 4, 6, 8, 12)
 _ORDER_ARRAY = np.array(_ORDERS)
 # Fraction of the strip of analyticity the error model relies on.
 _STRIP_MARGIN = 0.75
-# The broadcast path computes in float32: only for targets it can reach.
-_FLOAT32_TOL = 3e-7
-# Orders of the broadcast path that most poles take (see _edge_integrals).
-_FAST_ORDERS = (2, 3, 4, 6, 8)
+# Orders of the broadcast path that most poles take (see _edge_integrals):
+# two groups keep the regrouping cheap (measured faster than five).
+_FAST_ORDERS = (4, 8)
 _GL = {p: np.polynomial.legendre.leggauss(p) for p in _ORDERS}
-_GL32 = {p: (x.astype(np.float32), w.astype(np.float32)) for p, (x, w) in _GL.items()}
 
 # Symmetric 7-point rule of degree 5 on the triangle (Dunavant 1985, Table 5):
 # barycentric coordinates (3 per point) and weights summing to 1.
@@ -375,8 +373,9 @@ def _edge_integrals(lo, hi, beta, tol, expo, c, cut, integrand, params):
     poles, with strips ``beta`` (3, k) and per-pole ``tol`` (k,).
 
     Poles whose three edges each need at most ``_FAST_ORDERS[-1]`` points on a
-    single range take one broadcast evaluation at the order the neediest edge
-    asks; the rest go through ``_edge_ranges`` and ``_integrate``. ``expo``
+    single range take one broadcast evaluation at the smallest of
+    ``_FAST_ORDERS`` that their neediest edge allows; the rest go through
+    ``_edge_ranges`` and ``_integrate``. ``expo``
     (k,) marks poles whose exponential factor may narrow the strip or cross
     the cutoff; their ``c``, ``cut`` (3, k) are read. ``params`` are (3, k)
     or (k,) arrays.
@@ -389,30 +388,30 @@ def _edge_integrals(lo, hi, beta, tol, expo, c, cut, integrand, params):
     strip = beta
     e = np.flatnonzero(expo)
     if e.size:
+        # Only where c > 1/2 can the exponential narrow the strip below pi/3.
+        e = e[np.any(c[:, e] > 0.5, axis=0)]
+    if e.size:
         strip = beta.copy()
         strip[:, e] = np.minimum(beta[:, e], _narrow_strip(c[:, e], lo[:, e], hi[:, e]))
     need = _order_needed(length, strip, tol)
     need = np.maximum(np.maximum(need[0], need[1]), need[2])
-    order = np.zeros(k, dtype=np.int64)
-    for p in _FAST_ORDERS[::-1]:
-        order[need <= p] = p
-    if e.size:
-        crosses = (np.maximum(-lo[:, e], hi[:, e]) > cut[:, e]).any(axis=0)
-        order[e[crosses]] = 0
+    order = np.where(need <= _FAST_ORDERS[0], _FAST_ORDERS[0], np.where(need <= _FAST_ORDERS[1], _FAST_ORDERS[1], 0))
+    x = np.flatnonzero(expo)
+    if x.size:
+        crosses = (np.maximum(-lo[:, x], hi[:, x]) > cut[:, x]).any(axis=0)
+        order[x[crosses]] = 0
     out = np.zeros(lo.shape)
     for p in _FAST_ORDERS:
-        # float32 where the target allows: it halves the cost of the commonest path.
-        for f, dtype in (
-            (np.flatnonzero((order == p) & (tol >= _FLOAT32_TOL)), np.float32),
-            (np.flatnonzero((order == p) & (tol < _FLOAT32_TOL)), np.float64),
-        ):
-            if f.size == 0:
-                continue
-            nodes, weights = (_GL32 if dtype is np.float32 else _GL)[p]
-            half = (0.5 * length[:, f]).astype(dtype)
-            xq = nodes[:, None, None] * half + (lo[:, f].astype(dtype) + half)  # (p, 3, kf)
-            vals = integrand(xq, *(q[..., f].astype(dtype) for q in params))
-            out[:, f] = _weighted_sum(weights, vals) * half
+        sel = order == p
+        if not sel.any():
+            continue
+        nodes, weights = _GL[p]
+        every = sel.all()
+        f = slice(None) if every else np.flatnonzero(sel)
+        half = 0.5 * length[:, f]
+        xq = nodes[:, None, None] * half + (lo[:, f] + half)  # (p, 3, kf)
+        vals = integrand(xq, *(q if every else q[..., f] for q in params))
+        out[:, f] = _weighted_sum(weights, vals) * half
     slow = np.flatnonzero(order == 0)
     if slow.size == 0:
         return out, None
