@@ -17,7 +17,7 @@ class OBJECT_OT_waxwork_make_translucent(bpy.types.Operator):
 
     bl_idname = names.OT_MAKE_TRANSLUCENT
     bl_label = "Make Translucent"
-    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads a set)
+    bl_options = {"REGISTER", "UNDO"}
 
     preset: EnumProperty(
         name="Material",
@@ -60,7 +60,7 @@ class OBJECT_OT_waxwork_update(bpy.types.Operator):
 
     bl_idname = names.OT_UPDATE
     bl_label = "Update Now"
-    bl_options = {"REGISTER"}  # noqa: RUF012 (Blender reads a set)
+    bl_options = {"REGISTER"}
 
     @classmethod
     def poll(cls, context):
@@ -88,7 +88,7 @@ class OBJECT_OT_waxwork_remove(bpy.types.Operator):
 
     bl_idname = names.OT_REMOVE
     bl_label = "Remove"
-    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads a set)
+    bl_options = {"REGISTER", "UNDO"}
 
     @classmethod
     def poll(cls, context):

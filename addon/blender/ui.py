@@ -85,7 +85,7 @@ class MATERIAL_PT_waxwork_solver(WaxworkPanel, bpy.types.Panel):
 class MATERIAL_PT_waxwork_lighting(WaxworkPanel, bpy.types.Panel):
     bl_label = "Lighting"
     bl_parent_id = "MATERIAL_PT_waxwork"
-    bl_options = {"DEFAULT_CLOSED"}  # noqa: RUF012 (Blender reads a set)
+    bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
         layout = self.layout

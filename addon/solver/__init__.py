@@ -21,17 +21,16 @@ Glossary (one spelling per symbol; lengths in mm inside the solver):
 """
 
 from .dipole import POLE_CLEARANCE, R_d, R_d_inverse
-from .form_factor import (
-    DEFAULT_TOLERANCE,
-    form_factor,
-)
+from .form_factor import DEFAULT_TOLERANCE as FORM_FACTOR_TOLERANCE
+from .form_factor import form_factor
 from .fresnel import F_dr, F_r, F_t
 from .materials import PRESETS, Material
 from .reference import brute_force_radiosity, form_factor_reference
-from .subsurface import MODES, SubsurfaceSolver
+from .subsurface import DEFAULT_TOLERANCE, MODES, SubsurfaceSolver
 
 __all__ = [
     "DEFAULT_TOLERANCE",
+    "FORM_FACTOR_TOLERANCE",
     "MODES",
     "POLE_CLEARANCE",
     "PRESETS",
