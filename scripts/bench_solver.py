@@ -49,16 +49,20 @@ def wobble(v, t, amplitude=0.5):
     return v + amplitude * np.sin(c[:, [1, 2, 0]] / 12.0 + t)
 
 
-def reference(name, v, f, E, receivers, material=MARBLE, tag=""):
+def reference(name, v, f, E, receivers, material=MARBLE):
+    """Brute-force B at ``receivers`` (cached in .cache/), and the seconds a
+    brute-force solve of every face takes, timed on 40 receivers in this run."""
     CACHE.mkdir(exist_ok=True)
-    path = CACHE / f"bf_{name}_{len(f)}_{len(receivers)}{tag}.npy"
+    path = CACHE / f"bf_{name}_{len(f)}_{len(receivers)}.npy"
     if path.exists():
-        return np.load(path), None
+        B = np.load(path)
+    else:
+        B = brute_force_radiosity(v, f, E, material, receivers=receivers)
+        np.save(path, B)
+    some = receivers[:: max(1, len(receivers) // 40)][:40]
     t = time.perf_counter()
-    B = brute_force_radiosity(v, f, E, material, receivers=receivers)
-    seconds = time.perf_counter() - t
-    np.save(path, B)
-    return B, seconds
+    brute_force_radiosity(v, f, E, material, receivers=some)
+    return B, (time.perf_counter() - t) * len(f) / len(some)
 
 
 def errors(B, R):
@@ -155,11 +159,8 @@ def main():
         modes = ("on-the-fly",) if big else ("on-the-fly", "incremental", "render")
         res = timed_modes(v, f, E, modes=modes)
         receivers = np.arange(len(f)) if len(f) <= 8200 else np.sort(rng.choice(len(f), 300, replace=False))
-        R, bf_seconds = reference(name, v, f, E, receivers)
+        R, bf_full = reference(name, v, f, E, receivers)
         rms, mx = errors(res["B"][receivers], R)
-        if bf_seconds is None:
-            bf_seconds = np.nan
-        bf_full = bf_seconds * len(f) / len(receivers)
         st = res["stats"]
         rows.append(
             (name, len(f), st["links"], res["on-the-fly"], res.get("incremental", np.nan), res.get("render", np.nan))

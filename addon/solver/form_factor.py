@@ -393,9 +393,13 @@ def _edge_integrals(lo, hi, beta, tol, expo, c, cut, integrand, params):
     if e.size:
         strip = beta.copy()
         strip[:, e] = np.minimum(beta[:, e], _narrow_strip(c[:, e], lo[:, e], hi[:, e]))
-    need = _order_needed(length, strip, tol)
-    need = np.maximum(np.maximum(need[0], need[1]), need[2])
-    order = np.where(need <= _FAST_ORDERS[0], _FAST_ORDERS[0], np.where(need <= _FAST_ORDERS[1], _FAST_ORDERS[1], 0))
+    # Order p suffices on one segment where length * b_p <= 2 margin beta
+    # (the inverse of _order_needed, without its logarithms).
+    with np.errstate(divide="ignore"):
+        reach = (2.0 * _STRIP_MARGIN) * strip / length  # inf for empty ranges
+    worst = np.minimum(np.minimum(reach[0], reach[1]), reach[2])
+    b_small, b_big = _b_for(_FAST_ORDERS[0], tol), _b_for(_FAST_ORDERS[1], tol)
+    order = np.where(worst >= b_small, _FAST_ORDERS[0], np.where(worst >= b_big, _FAST_ORDERS[1], 0))
     x = np.flatnonzero(expo)
     if x.size:
         crosses = (np.maximum(-lo[:, x], hi[:, x]) > cut[:, x]).any(axis=0)
