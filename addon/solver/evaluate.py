@@ -16,33 +16,29 @@ def pull_up(tree, geom, E):
     return np.divide(total, geom.area[:, None], out=np.zeros_like(total), where=geom.area[:, None] > 0)
 
 
-def gather(recv, emit, coef, E_node, n_nodes):
-    """Sum over links of ``coef * E[emit]`` at each receiver node.
+def gather(recv, emit, rows, E_node, n_nodes, starts=None):
+    """Sum over links of ``coefficient * E[emit]`` at each receiver node.
 
-    recv, emit (k,), sorted by ``recv``; coef (k, c, 3) or (k, 3); E_node (n, 3).
-    Returns (n, c, 3) or (n, 3).
-
-    Links sorted by receiver make this one ``np.add.reduceat`` over
-    contiguous runs (several times faster than a bincount per column).
+    recv, emit (k,); rows (c, 3, k): coefficient c, channel, link, each row
+    contiguous (numpy is several times slower on a (k, c, 3) layout, whose
+    inner loops run over 3 elements); E_node (n, 3).
+    ``starts`` (g,): where each receiver's run begins if the links are
+    sorted by receiver, to sum runs with ``reduceat``; else one bincount per
+    row. Returns (n, c, 3).
     """
-    wide = coef.ndim == 3
-    shape = (n_nodes, *coef.shape[1:])
-    out = np.zeros(shape)
+    c = rows.shape[0]
+    out = np.zeros((n_nodes, c, 3))
     if recv.size == 0:
         return out
-    vals = coef * (E_node[emit][:, None, :] if wide else E_node[emit])
-    starts = np.flatnonzero(np.r_[True, recv[1:] != recv[:-1]])
-    out[recv[starts]] = np.add.reduceat(vals, starts, axis=0)
+    Ee = E_node[emit].T  # (3, k)
+    for ch in range(3):
+        vals = rows[:, ch, :] * Ee[ch]
+        if starts is None:
+            for j in range(c):
+                out[:, j, ch] = np.bincount(recv, weights=vals[j], minlength=n_nodes)
+        else:
+            out[recv[starts], :, ch] = np.add.reduceat(vals, starts, axis=1).T
     return out
-
-
-def gather_unsorted(recv, emit, coef, E_node, n_nodes):
-    """``gather`` for links in any order (one bincount per column): cheaper
-    than sorting a link set that is used once (on-the-fly mode)."""
-    vals = coef * (E_node[emit][:, None, :] if coef.ndim == 3 else E_node[emit])
-    flat = vals.reshape(vals.shape[0], -1)
-    out = np.stack([np.bincount(recv, weights=flat[:, j], minlength=n_nodes) for j in range(flat.shape[1])], axis=1)
-    return out.reshape((n_nodes, *vals.shape[1:]))
 
 
 def push_down(tree, geom, acc, leaf_normal):

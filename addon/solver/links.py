@@ -90,9 +90,10 @@ class Links:
     ----------
     far_recv, far_emit : (k,) int64
         Node indices.
-    far_coef : (k, 7, 3) float64
-        Per channel: value at the receiver centroid, gradient in position (3)
-        and in normal (3), each per unit irradiance of the emitter.
+    far_coef : (7, 3, k) float64
+        Value at the receiver centroid, gradient in position (3) and in
+        normal (3), per channel and link, per unit irradiance of the emitter
+        (rows contiguous over links, as the gather wants).
     near_recv, near_emit : (j,) int64
         Leaf node indices.
     near_coef : (j, 3) float64
@@ -112,12 +113,6 @@ class Links:
     @property
     def count(self):
         return self.far_recv.shape[0] + self.near_recv.shape[0]
-
-
-def sorted_by_receiver(recv, *arrays):
-    """``recv`` and ``arrays`` reordered by receiver (stable), as the gather needs."""
-    order = np.argsort(recv, kind="stable")
-    return (recv[order], *(a[order] for a in arrays))
 
 
 def refine(tree, geom, material, oracle):
@@ -271,7 +266,7 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
 
 
 def far_coefficients(tree, geom, triangles, r, e, cubature, material):
-    """Coefficients (k, 7, 3) of far links (see ``Links.far_coef``).
+    """Coefficients (7, 3, k) of far links (see ``Links.far_coef``).
 
     An emitter is its centroid with a second-order correction from its second
     moment M, or, where ``cubature`` (k,) says so, its triangle's 7-point rule.
@@ -288,39 +283,38 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material):
     from .form_factor import _CUBATURE_BARY, _CUBATURE_W
 
     k = r.shape[0]
-    coef = np.zeros((k, 7, 3))
-    cl = np.flatnonzero(~cubature)
-    lf = np.flatnonzero(cubature)
-    # Blocks small enough for the temporaries to stay in cache (3x faster).
-    for lo in range(0, cl.size, _BLOCK):
-        c = cl[lo : lo + _BLOCK]
-        coef[c] = _sampled(
-            geom.centroid[r[c]],
-            geom.normal[r[c]],
-            geom.centroid[e[c]][:, None, :],
-            geom.area[e[c]][:, None],
-            geom.normal[e[c]],
-            geom.second_moment[e[c]],
-            material,
-        )
-    for lo in range(0, lf.size, _BLOCK // 7):
-        c = lf[lo : lo + _BLOCK // 7]
-        tri = triangles[tree.order[e[c]]]
-        pts = (
-            _CUBATURE_BARY[:, 0, None] * tri[:, None, 0]
-            + _CUBATURE_BARY[:, 1, None] * tri[:, None, 1]
-            + _CUBATURE_BARY[:, 2, None] * tri[:, None, 2]
-        )
-        w = geom.area[e[c]][:, None] * _CUBATURE_W[None, :]
-        coef[c] = _sampled(geom.centroid[r[c]], geom.normal[r[c]], pts, w, geom.normal[e[c]], None, material)
+    coef = np.zeros((7, 3, k))
+    # A leaf receiver is evaluated at its own centroid: no gradients needed.
+    grad = ~tree.is_leaf[r]
+    for kind_mask, step in ((~cubature, _BLOCK), (cubature, _BLOCK // 7)):
+        for with_grad in (False, True):
+            idx = np.flatnonzero(kind_mask & (grad == with_grad))
+            # Blocks small enough for the temporaries to stay in cache (3x faster).
+            for lo in range(0, idx.size, step):
+                c = idx[lo : lo + step]
+                if step == _BLOCK:
+                    pts = geom.centroid[e[c]][:, None, :]
+                    w, M = geom.area[e[c]][:, None], geom.second_moment[e[c]]
+                else:
+                    tri = triangles[tree.order[e[c]]]
+                    pts = (
+                        _CUBATURE_BARY[:, 0, None] * tri[:, None, 0]
+                        + _CUBATURE_BARY[:, 1, None] * tri[:, None, 1]
+                        + _CUBATURE_BARY[:, 2, None] * tri[:, None, 2]
+                    )
+                    w, M = geom.area[e[c]][:, None] * _CUBATURE_W[None, :], None
+                coef[:, :, c] = _sampled(
+                    geom.centroid[r[c]], geom.normal[r[c]], pts, w, geom.normal[e[c]], M, material, with_grad
+                ).transpose(1, 2, 0)
     return coef
 
 
-def _sampled(x, N, y, A, n_e, M, material):
+def _sampled(x, N, y, A, n_e, M, material, gradients=True):
     """Far-link coefficients (k, 7, 3) from emitter sample points y (k, q, 3)
     of weights A (k, q) on a plane of normal n_e (k, 3) (and, for single
-    points, second moments M (k, 6)). The pole clearance from the emitter's
-    plane is that of ``form_factor`` (``dipole.POLE_CLEARANCE``).
+    points, second moments M (k, 6)); without ``gradients`` only the values
+    (the rest stays zero). The pole clearance from the emitter's plane is that
+    of ``form_factor`` (``dipole.POLE_CLEARANCE``).
 
     With ``D = y - x``, pole p at ``x + c_p N`` sees ``y`` at
     ``s^2 = |D|^2 - 2 c_p D.N + c_p^2``, so the per-point products are shared
@@ -368,18 +362,21 @@ def _sampled(x, N, y, A, n_e, M, material):
                 wMw = (DMD - 2.0 * c * DMN + c * c * NMN) / s2
                 v = f0 + 0.5 * (f2 * wMw + f1 * inv * (trM - wMw))
             value += np.sum(A * v, axis=1)
+            if not gradients:
+                continue
             u = A * f1 * inv
             U += u
             UN += c * u
             su = u.sum(axis=1)
             cU += c * su
             c2U += c * c * su
-        # d/dx = -sum A f' (D - c N)/s ; d/dN = -sum c A f' (D - c N)/s
-        gx = -np.stack([np.sum(U * D[j], axis=1) for j in range(3)], axis=1) + cU[:, None] * N
-        gN = -np.stack([np.sum(UN * D[j], axis=1) for j in range(3)], axis=1) + c2U[:, None] * N
         coef[:, 0, ch] = scale[ch] * value
-        coef[:, 1:4, ch] = scale[ch] * gx
-        coef[:, 4:7, ch] = scale[ch] * gN
+        if gradients:
+            # d/dx = -sum A f' (D - c N)/s ; d/dN = -sum c A f' (D - c N)/s
+            gx = -np.stack([np.sum(U * D[j], axis=1) for j in range(3)], axis=1) + cU[:, None] * N
+            gN = -np.stack([np.sum(UN * D[j], axis=1) for j in range(3)], axis=1) + c2U[:, None] * N
+            coef[:, 1:4, ch] = scale[ch] * gx
+            coef[:, 4:7, ch] = scale[ch] * gN
     return coef
 
 

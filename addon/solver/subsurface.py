@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from . import links as lk
-from .evaluate import gather, gather_unsorted, pull_up, push_down
+from .evaluate import gather, pull_up, push_down
 from .hierarchy import node_geometry
 from .hierarchy_clusters import build_cluster_tree
 from .hierarchy_subdivision import build_subdivision_tree, levels_for
@@ -177,7 +177,7 @@ class SubsurfaceSolver:
             point = np.zeros(near.shape[0], dtype=bool)
             near_coef = lk.far_coefficients(
                 self.tree, self.geom, self._triangles_mm, near[:, 0], near[:, 1], point, self.material
-            )[:, 0]
+            )[0].T
         else:
             near_coef = lk.near_coefficients(
                 self.tree,
@@ -222,9 +222,11 @@ class SubsurfaceSolver:
         n = self.tree.n_nodes
         far_key = far[:, 0] * n + far[:, 1] + n * n * cubature
         near_key = near[:, 0] * n + near[:, 1]
-        far_coef = np.zeros((far.shape[0], 7, 3))
+        far_coef = np.zeros((7, 3, far.shape[0]))
         near_coef = np.zeros((near.shape[0], 3))
-        missing_far = _reuse(old.far_recv * n + old.far_emit + n * n * old.cubature, old.far_coef, far_key, far_coef)
+        missing_far = _reuse(
+            old.far_recv * n + old.far_emit + n * n * old.cubature, old.far_coef, far_key, far_coef, axis=-1
+        )
         missing_near = _reuse(old.near_recv * n + old.near_emit, old.near_coef, near_key, near_coef)
         moved = lk.node_motion(self._reference, self.geom, self.material)
         stale_far = lk.staleness(self.geom, moved, far[:, 0], far[:, 1], self.material)
@@ -238,7 +240,7 @@ class SubsurfaceSolver:
             )
         f, j = np.flatnonzero(redo_far), np.flatnonzero(redo_near)
         fc, nc, t_far, t_near = self._coefficients(far[f], cubature[f], near[j])
-        far_coef[f], near_coef[j] = fc, nc
+        far_coef[:, :, f], near_coef[j] = fc, nc
         # Nodes none of whose links kept an old coefficient are fresh again.
         kept = np.zeros(n, dtype=bool)
         for recv, emit, redo in ((far[:, 0], far[:, 1], redo_far), (near[:, 0], near[:, 1], redo_near)):
@@ -318,17 +320,11 @@ class SubsurfaceSolver:
         E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
         n, L = self.tree.n_nodes, self.tree.n_leaves
         E_node = pull_up(self.tree, self.geom, E_leaf)
-        if self.mode == "on-the-fly":
-            # Used once: no regrouping.
-            acc = gather_unsorted(links.far_recv, links.far_emit, links.far_coef, E_node, n)
-            B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal)
-            B_leaf += gather_unsorted(links.near_recv, links.near_emit, links.near_coef, E_node, L)
-        else:
-            g = self._gather_plan(links)
-            # Leaf receivers need only the value; clusters also their gradients.
-            acc = gather(g["c_recv"], g["c_emit"], g["c_coef"], E_node, n)
-            B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal)
-            B_leaf += gather(g["l_recv"], g["l_emit"], g["l_coef"], E_node, L)
+        g = self._gather_plan(links)
+        # Leaf receivers need only the value; clusters also their gradients.
+        acc = gather(g["c_recv"], g["c_emit"], g["c_rows"], E_node, n, g["c_starts"])
+        B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal)
+        B_leaf += gather(g["l_recv"], g["l_emit"], g["l_rows"], E_node, L, g["l_starts"])[:, 0]
         self._B_leaf = B_leaf
         if per_leaf:
             return np.maximum(B_leaf[self._slot], 0.0)
@@ -341,22 +337,37 @@ class SubsurfaceSolver:
         return np.maximum(B, 0.0)
 
     def _gather_plan(self, links):
-        """Links regrouped for the gather, once per link set: far links into
-        clusters (kept whole) and leaves (value only, with the near links),
-        each sorted by receiver."""
+        """Links regrouped for the gather: far links with cluster receivers
+        (all 7 coefficients) and those with leaf receivers (the value only,
+        with the near links), as contiguous rows (see ``evaluate.gather``);
+        sorted by receiver and kept with the links, except in on-the-fly mode
+        where they are used once."""
         plan = getattr(links, "_plan", None)
-        if plan is None:
-            L = self.tree.n_leaves
-            leaf = links.far_recv < L
-            c_recv, c_emit, c_coef = lk.sorted_by_receiver(
-                links.far_recv[~leaf], links.far_emit[~leaf], links.far_coef[~leaf]
-            )
-            l_recv, l_emit, l_coef = lk.sorted_by_receiver(
-                np.concatenate([links.far_recv[leaf], links.near_recv]),
-                np.concatenate([links.far_emit[leaf], links.near_emit]),
-                np.concatenate([links.far_coef[leaf, 0], links.near_coef]),
-            )
-            plan = dict(c_recv=c_recv, c_emit=c_emit, c_coef=c_coef, l_recv=l_recv, l_emit=l_emit, l_coef=l_coef)
+        if plan is not None:
+            return plan
+        L = self.tree.n_leaves
+        leaf = links.far_recv < L
+        c, lf = np.flatnonzero(~leaf), np.flatnonzero(leaf)
+        # np.take keeps the rows contiguous (a boolean index on the last axis
+        # would make the link axis the outermost in memory).
+        groups = {
+            "c": (links.far_recv[c], links.far_emit[c], np.take(links.far_coef, c, axis=-1)),
+            "l": (
+                np.concatenate([links.far_recv[lf], links.near_recv]),
+                np.concatenate([links.far_emit[lf], links.near_emit]),
+                np.concatenate([np.take(links.far_coef[0], lf, axis=-1), links.near_coef.T], axis=1)[None],
+            ),
+        }
+        keep = self.mode != "on-the-fly"
+        plan = {}
+        for key, (recv, emit, rows) in groups.items():
+            starts = None
+            if keep:
+                order = np.argsort(recv, kind="stable")
+                recv, emit, rows = recv[order], emit[order], np.take(rows, order, axis=-1)
+                starts = np.flatnonzero(np.r_[True, recv[1:] != recv[:-1]]) if recv.size else None
+            plan.update({f"{key}_recv": recv, f"{key}_emit": emit, f"{key}_starts": starts, f"{key}_rows": rows})
+        if keep:
             links._plan = plan
         return plan
 
@@ -372,14 +383,19 @@ class SubsurfaceSolver:
         return vertex_average(self._leaf_faces, self._leaf_vertices_mm.shape[0], B_fine, a)[: len(self.vertices)]
 
 
-def _reuse(old_keys, old_values, new_keys, out):
-    """Copy into ``out`` the values of links kept from before (matched by key);
-    returns the mask of new links that had none."""
+def _reuse(old_keys, old_values, new_keys, out, axis=0):
+    """Copy into ``out`` the values of links kept from before (matched by key;
+    links along ``axis``); returns the mask of new links that had none."""
     order = np.argsort(old_keys)
     sk = old_keys[order]
     pos = np.minimum(np.searchsorted(sk, new_keys), max(sk.size - 1, 0))
     found = (sk.size > 0) & (sk[pos] == new_keys) if sk.size else np.zeros(new_keys.shape, dtype=bool)
-    out[found] = old_values[order[pos[found]]]
+    src = np.take(old_values, order[pos[found]], axis=axis)
+    idx = np.flatnonzero(found)
+    if axis == 0:
+        out[idx] = src
+    else:
+        out[..., idx] = src
     return ~found
 
 

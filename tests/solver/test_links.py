@@ -20,14 +20,13 @@ def test_links_cover_every_pair_of_leaves_once(tolerance):
     g = node_geometry(tree, v[f])
     m = Material.preset("marble")
     far, _, near, _ = lk.refine(tree, g, m, lk.Oracle.from_tolerance(tolerance))
-    coef = np.zeros((far.shape[0], 7, 3))
-    coef[:, 0, :] = g.area[far[:, 1], None]
+    coef = np.zeros((7, 3, far.shape[0]))
+    coef[0] = g.area[far[:, 1]]
     n = tree.n_nodes
     ones = np.ones((n, 3))
-    fr, fe, fc = lk.sorted_by_receiver(far[:, 0], far[:, 1], coef)
-    B = push_down(tree, g, gather(fr, fe, fc, ones, n), g.normal[: tree.n_leaves])
-    nr, ne, nc = lk.sorted_by_receiver(near[:, 0], near[:, 1], g.area[near[:, 1], None] * np.ones(3))
-    B += gather(nr, ne, nc, ones, tree.n_leaves)
+    B = push_down(tree, g, gather(far[:, 0], far[:, 1], coef, ones, n), g.normal[: tree.n_leaves])
+    near_rows = (g.area[near[:, 1], None] * np.ones(3)).T[None]
+    B += gather(near[:, 0], near[:, 1], near_rows, ones, tree.n_leaves)[:, 0]
     np.testing.assert_allclose(B, g.area[tree.root], rtol=1e-12)
     assert near.shape[0] < tree.n_leaves**2 / 4  # and the hierarchy did link far pairs coarsely
 
@@ -65,7 +64,8 @@ def test_far_coefficients_match_the_form_factor_sum_where_far():
         if leaves.size * emit.size > 2000:
             continue
         x, N = g.centroid[leaves], g.normal[leaves]
-        val = coef[i, 0] + (x - g.centroid[r]) @ coef[i, 1:4] + (N - g.normal[r]) @ coef[i, 4:7]
+        c = coef[:, :, i]
+        val = c[0] + (x - g.centroid[r]) @ c[1:4] + (N - g.normal[r]) @ c[4:7]
         rr, ee = np.repeat(np.arange(leaves.size), emit.size), np.tile(emit, leaves.size)
         exact = form_factor(tri[ee], x[rr], N[rr], m).reshape(leaves.size, emit.size, 3).sum(1)
         # The oracle's budget: a fraction of the link, or of R_d total.
