@@ -103,21 +103,7 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
             s.face_radiosity(E * (1.0 + 0.1 * k))
             best = min(best, time.perf_counter() - t)
         out["render"] = best
-        links = s._links
-        out["links_MB"] = (
-            sum(
-                a.nbytes
-                for a in (
-                    links.far_recv,
-                    links.far_emit,
-                    links.far_coef,
-                    links.near_recv,
-                    links.near_emit,
-                    links.near_coef,
-                )
-            )
-            / 1e6
-        )
+        out["links_MB"] = s._links.nbytes / 1e6
     return out
 
 

@@ -16,28 +16,30 @@ def pull_up(tree, geom, E):
     return np.divide(total, geom.area[:, None], out=np.zeros_like(total), where=geom.area[:, None] > 0)
 
 
-def gather(recv, emit, rows, E_node, n_nodes, starts=None):
-    """Sum over links of ``coefficient * E[emit]`` at each receiver node.
+def gather(recv, emit, rows, E_channels, out, starts=None):
+    """Add to ``out`` (n, c, 3) the sum over links of ``coefficient *
+    E[emit]`` at each receiver node.
 
     recv, emit (k,); rows (c, 3, k): coefficient c, channel, link, each row
     contiguous (numpy is several times slower on a (k, c, 3) layout, whose
-    inner loops run over 3 elements); E_node (n, 3).
+    inner loops run over 3 elements); E_channels (3, n): irradiance per
+    channel, contiguous (``np.take`` from it is ten times faster than
+    indexing rows of an (n, 3) array).
     ``starts`` (g,): where each receiver's run begins if the links are
     sorted by receiver, to sum runs with ``reduceat``; else one bincount per
-    row. Returns (n, c, 3).
+    row.
     """
-    c = rows.shape[0]
-    out = np.zeros((n_nodes, c, 3))
     if recv.size == 0:
         return out
-    Ee = E_node[emit].T  # (3, k)
+    n, c = out.shape[0], rows.shape[0]
+    heads = None if starts is None else recv[starts]
     for ch in range(3):
-        vals = rows[:, ch, :] * Ee[ch]
+        vals = rows[:, ch, :] * np.take(E_channels[ch], emit)
         if starts is None:
             for j in range(c):
-                out[:, j, ch] = np.bincount(recv, weights=vals[j], minlength=n_nodes)
+                out[:, j, ch] += np.bincount(recv, weights=vals[j], minlength=n)
         else:
-            out[recv[starts], :, ch] = np.add.reduceat(vals, starts, axis=1).T
+            out[heads, :, ch] += np.add.reduceat(vals, starts, axis=1).T
     return out
 
 

@@ -23,6 +23,12 @@ from .form_factor import form_factor
 _BLOCK = 8192
 
 
+def _for_blocks(fn, n, size):
+    """``fn(lo, hi)`` over consecutive blocks of ``range(n)``."""
+    for lo in range(0, n, size):
+        fn(lo, min(lo + size, n))
+
+
 @dataclass(frozen=True)
 class Oracle:
     """Thresholds of the refinement oracle, all set from one tolerance.
@@ -82,37 +88,61 @@ class SolidAngleOracle:
     form_factor_tolerance: float = 1e-3
 
 
+RUNS = ("cluster point", "cluster cubature", "leaf point", "leaf cubature", "near")
+
+
 @dataclass
 class Links:
-    """The link set of one solve.
+    """The link set of one solve, in five runs (``RUNS``): far links to
+    cluster receivers (7 coefficients: value, gradients in position and
+    normal) with a point-sampled or a 7-point emitter, the same to leaf
+    receivers (the value only), and near links (form factors, leaf to leaf).
 
     Attributes
     ----------
-    far_recv, far_emit : (k,) int64
-        Node indices.
-    far_coef : (7, 3, k) float64
-        Value at the receiver centroid, gradient in position (3) and in
-        normal (3), per channel and link, per unit irradiance of the emitter
+    recv, emit : (k,) int64
+        Node indices; run i is ``[bounds[i], bounds[i + 1])``, sorted by
+        receiver within it when the links are kept (``arrange``).
+    bounds : (6,) int64
+    cluster_coef : (7, 3, bounds[2]) float64
+        Per coefficient, channel and link, per unit irradiance of the emitter
         (rows contiguous over links, as the gather wants).
-    near_recv, near_emit : (j,) int64
-        Leaf node indices.
-    near_coef : (j, 3) float64
-        Form factors.
-    cubature : (k,) bool
-        Far links whose leaf emitter takes the 7-point rule.
+    leaf_coef : (3, k - bounds[2]) float64
     """
 
-    far_recv: np.ndarray
-    far_emit: np.ndarray
-    far_coef: np.ndarray
-    near_recv: np.ndarray
-    near_emit: np.ndarray
-    near_coef: np.ndarray
-    cubature: np.ndarray
+    recv: np.ndarray
+    emit: np.ndarray
+    bounds: np.ndarray
+    cluster_coef: np.ndarray
+    leaf_coef: np.ndarray
 
     @property
     def count(self):
-        return self.far_recv.shape[0] + self.near_recv.shape[0]
+        return self.recv.shape[0]
+
+    @property
+    def kind(self):
+        """Run of each link (k,) int64."""
+        return np.repeat(np.arange(len(RUNS)), np.diff(self.bounds))
+
+    @property
+    def nbytes(self):
+        return sum(a.nbytes for a in (self.recv, self.emit, self.cluster_coef, self.leaf_coef))
+
+
+def arrange(n_leaves, far, cubature, near, by_receiver):
+    """Links (without coefficients) from ``refine``'s output, in runs, and
+    sorted by receiver within each run if ``by_receiver`` (for a gather by
+    ``reduceat``, when the links are kept)."""
+    leaf = far[:, 0] < n_leaves
+    kind = np.concatenate([2 * leaf + cubature, np.full(near.shape[0], 4)]).astype(np.int64)
+    recv = np.concatenate([far[:, 0], near[:, 0]])
+    emit = np.concatenate([far[:, 1], near[:, 1]])
+    key = kind * (int(recv.max(initial=0)) + 1) + recv if by_receiver else kind.astype(np.uint8)
+    order = np.argsort(key, kind="stable")
+    bounds = np.searchsorted(kind[order], np.arange(len(RUNS) + 1))
+    k, kc = recv.shape[0], int(bounds[2])
+    return Links(recv[order], emit[order], bounds, np.zeros((7, 3, kc)), np.zeros((3, k - kc)))
 
 
 def refine(tree, geom, material, oracle):
@@ -142,7 +172,7 @@ def refine(tree, geom, material, oracle):
     tested = 0
     while r_cand.size:
         tested += r_cand.size
-        bad_e, bad_r, cubature = link_badness(geom, is_leaf, r_cand, e_cand, material, oracle)
+        bad_e, bad_r, cubature = _badness_blocks(geom, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
         leaf_r, leaf_e = is_leaf[r_cand], is_leaf[e_cand]
         both = ~ok & leaf_r & leaf_e
@@ -161,6 +191,21 @@ def refine(tree, geom, material, oracle):
         r_cand = np.concatenate([r1, r2])
         e_cand = np.concatenate([e1, e2])
     return np.concatenate(far), np.concatenate(cub), np.concatenate(near), tested
+
+
+def _badness_blocks(geom, is_leaf, r, e, material, oracle):
+    """``link_badness`` in blocks small enough for the temporaries to stay in
+    cache."""
+    k = r.shape[0]
+    bad_e, bad_r, cubature = np.empty(k), np.empty(k), np.empty(k, dtype=bool)
+
+    def block(lo, hi):
+        bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = link_badness(
+            geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle
+        )
+
+    _for_blocks(block, k, _BLOCK)
+    return bad_e, bad_r, cubature
 
 
 def _open(tree, nchild, r, e, side):
@@ -217,15 +262,15 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
     """
     if isinstance(oracle, SolidAngleOracle):
         return _solid_angle_badness(geom, is_leaf, r, e, oracle)
-    w = geom.centroid[e] - geom.centroid[r]
-    wN = np.einsum("kc,kc->k", w, geom.normal[r])
+    w = np.take(geom.centroid, e, axis=0) - np.take(geom.centroid, r, axis=0)
+    wN = np.einsum("kc,kc->k", w, np.take(geom.normal, r, axis=0))
     ww = np.einsum("kc,kc->k", w, w)
-    reach = geom.radius[r] + geom.radius[e]
-    spread = float(material.z_v.max()) * np.sqrt(np.maximum(2.0 * (1.0 - geom.flatness[r]), 0.0))
-    r_r = np.where(is_leaf[r], 0.0, np.maximum(geom.radius[r], spread))
-    r_e = geom.radius[e]
-    leaf_e = is_leaf[e]
-    area = geom.area[e]
+    radius_r, r_e = np.take(geom.radius, r), np.take(geom.radius, e)
+    reach = radius_r + r_e
+    spread = float(material.z_v.max()) * np.sqrt(np.maximum(2.0 * (1.0 - np.take(geom.flatness, r)), 0.0))
+    r_r = np.where(np.take(is_leaf, r), 0.0, np.maximum(radius_r, spread))
+    leaf_e = np.take(is_leaf, e)
+    area = np.take(geom.area, e)
     k = r.shape[0]
     bad_e, bad_r = np.zeros(k), np.zeros(k)
     cubature = np.zeros(k, dtype=bool)
@@ -265,12 +310,14 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
     return bad_e, bad_r, cubature
 
 
-def far_coefficients(tree, geom, triangles, r, e, cubature, material):
-    """Coefficients (7, 3, k) of far links (see ``Links.far_coef``).
+def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=True):
+    """Coefficients (7, 3, k) of far links (``Links.cluster_coef``), or
+    (1, 3, k) without ``gradients`` (leaf receivers, evaluated at their own
+    centroid).
 
     An emitter is its centroid with a second-order correction from its second
-    moment M, or, where ``cubature`` (k,) says so, its triangle's 7-point rule.
-    For pole
+    moment M, or, if ``cubature`` (bool, for all k links), its triangle's
+    7-point rule. For pole
     ``p = x + c N`` of the receiver, emitter point y with weight A, ``f`` the
     pole kernel at ``s = |y - p|`` and ``w = (y - p)/s``:
 
@@ -283,37 +330,41 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material):
     from .form_factor import _CUBATURE_BARY, _CUBATURE_W
 
     k = r.shape[0]
-    coef = np.zeros((7, 3, k))
-    # A leaf receiver is evaluated at its own centroid: no gradients needed.
-    grad = ~tree.is_leaf[r]
-    for kind_mask, step in ((~cubature, _BLOCK), (cubature, _BLOCK // 7)):
-        for with_grad in (False, True):
-            idx = np.flatnonzero(kind_mask & (grad == with_grad))
-            # Blocks small enough for the temporaries to stay in cache (3x faster).
-            for lo in range(0, idx.size, step):
-                c = idx[lo : lo + step]
-                if step == _BLOCK:
-                    pts = geom.centroid[e[c]][:, None, :]
-                    w, M = geom.area[e[c]][:, None], geom.second_moment[e[c]]
-                else:
-                    tri = triangles[tree.order[e[c]]]
-                    pts = (
-                        _CUBATURE_BARY[:, 0, None] * tri[:, None, 0]
-                        + _CUBATURE_BARY[:, 1, None] * tri[:, None, 1]
-                        + _CUBATURE_BARY[:, 2, None] * tri[:, None, 2]
-                    )
-                    w, M = geom.area[e[c]][:, None] * _CUBATURE_W[None, :], None
-                coef[:, :, c] = _sampled(
-                    geom.centroid[r[c]], geom.normal[r[c]], pts, w, geom.normal[e[c]], M, material, with_grad
-                ).transpose(1, 2, 0)
-    return coef
+    out = np.zeros((7 if gradients else 1, 3, k))
+
+    def block(lo, hi):
+        rr, ee = r[lo:hi], e[lo:hi]
+        if cubature:
+            tri = triangles[np.take(tree.order, ee)]
+            pts = (
+                _CUBATURE_BARY[:, 0, None] * tri[:, None, 0]
+                + _CUBATURE_BARY[:, 1, None] * tri[:, None, 1]
+                + _CUBATURE_BARY[:, 2, None] * tri[:, None, 2]
+            )
+            w, M = np.take(geom.area, ee)[:, None] * _CUBATURE_W[None, :], None
+        else:
+            pts = np.take(geom.centroid, ee, axis=0)[:, None, :]
+            w, M = np.take(geom.area, ee)[:, None], np.take(geom.second_moment, ee, axis=0)
+        out[:, :, lo:hi] = _sampled(
+            np.take(geom.centroid, rr, axis=0),
+            np.take(geom.normal, rr, axis=0),
+            pts,
+            w,
+            np.take(geom.normal, ee, axis=0),
+            M,
+            material,
+            gradients,
+        )
+
+    # Blocks small enough for the temporaries to stay in cache (3x faster).
+    _for_blocks(block, k, _BLOCK // 7 if cubature else _BLOCK)
+    return out
 
 
 def _sampled(x, N, y, A, n_e, M, material, gradients=True):
-    """Far-link coefficients (k, 7, 3) from emitter sample points y (k, q, 3)
-    of weights A (k, q) on a plane of normal n_e (k, 3) (and, for single
-    points, second moments M (k, 6)); without ``gradients`` only the values
-    (the rest stays zero). The pole clearance from the emitter's plane is that
+    """Far-link coefficients (7, 3, k), or (1, 3, k) without ``gradients``,
+    from emitter sample points y (k, q, 3) of weights A (k, q) on a plane of
+    normal n_e (k, 3) (and, for single points, second moments M (k, 6)). The pole clearance from the emitter's plane is that
     of ``form_factor`` (``dipole.POLE_CLEARANCE``).
 
     With ``D = y - x``, pole p at ``x + c_p N`` sees ``y`` at
@@ -337,7 +388,7 @@ def _sampled(x, N, y, A, n_e, M, material, gradients=True):
         DMN = np.sum(Dk * MN, axis=0)[:, None]
         NMN = np.sum(Nk * MN, axis=0)[:, None]
         trM = (M[:, 0] + M[:, 1] + M[:, 2])[:, None]
-    coef = np.zeros((k, 7, 3))
+    coef = np.zeros((7 if gradients else 1, 3, k))
     scale = material.alpha_prime / (4.0 * np.pi)
     for ch in range(3):
         U = np.zeros(dd.shape)  # sum over the channel's poles of A f'/s
@@ -370,13 +421,12 @@ def _sampled(x, N, y, A, n_e, M, material, gradients=True):
             su = u.sum(axis=1)
             cU += c * su
             c2U += c * c * su
-        coef[:, 0, ch] = scale[ch] * value
+        coef[0, ch] = scale[ch] * value
         if gradients:
             # d/dx = -sum A f' (D - c N)/s ; d/dN = -sum c A f' (D - c N)/s
-            gx = -np.stack([np.sum(U * D[j], axis=1) for j in range(3)], axis=1) + cU[:, None] * N
-            gN = -np.stack([np.sum(UN * D[j], axis=1) for j in range(3)], axis=1) + c2U[:, None] * N
-            coef[:, 1:4, ch] = scale[ch] * gx
-            coef[:, 4:7, ch] = scale[ch] * gN
+            for j in range(3):
+                coef[1 + j, ch] = scale[ch] * (cU * N[:, j] - np.sum(U * D[j], axis=1))
+                coef[4 + j, ch] = scale[ch] * (c2U * N[:, j] - np.sum(UN * D[j], axis=1))
     return coef
 
 
@@ -393,10 +443,18 @@ def _sym_mul(M, v):
 
 
 def near_coefficients(tree, triangles, geom, r, e, material, tolerance):
-    """Form factors (j, 3) of near links: emitter leaf triangle at the receiver
+    """Form factors (3, j) of near links: emitter leaf triangle at the receiver
     leaf's centroid and normal (mm)."""
-    tri = triangles[tree.order[e]]
-    return form_factor(tri, geom.centroid[r], _unit(geom.normal[r]), material, 1.0, tolerance)
+    out = np.empty((3, r.shape[0]))
+
+    def block(lo, hi):
+        tri = triangles[np.take(tree.order, e[lo:hi])]
+        x = np.take(geom.centroid, r[lo:hi], axis=0)
+        N = _unit(np.take(geom.normal, r[lo:hi], axis=0))
+        out[:, lo:hi] = form_factor(tri, x, N, material, 1.0, tolerance).T
+
+    _for_blocks(block, r.shape[0], _BLOCK // 2)
+    return out
 
 
 def _unit(n):

@@ -167,47 +167,58 @@ class SubsurfaceSolver:
 
     # -- links -----------------------------------------------------------------
 
-    def _coefficients(self, far, cubature, near):
-        t0 = time.perf_counter()
-        far_coef = lk.far_coefficients(
-            self.tree, self.geom, self._triangles_mm, far[:, 0], far[:, 1], cubature, self.material
+    def _coefficients(self, links, redo=None):
+        """Fill in the coefficients of ``links`` (all, or those where ``redo``
+        (k,) is set); returns the seconds spent on far and on near links."""
+        seconds = [0.0, 0.0]
+        for run in range(len(lk.RUNS)):
+            lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
+            idx = slice(lo, hi) if redo is None else lo + np.flatnonzero(redo[lo:hi])
+            r, e = links.recv[idx], links.emit[idx]
+            if r.size == 0:
+                continue
+            t = time.perf_counter()
+            if run < 2:
+                out, at = links.cluster_coef, idx
+            else:
+                out = links.leaf_coef[None]
+                at = slice(lo - links.bounds[2], hi - links.bounds[2]) if redo is None else idx - links.bounds[2]
+            if run == 4 and self.near_field == "form factor":
+                out[0][:, at] = lk.near_coefficients(
+                    self.tree, self._triangles_mm, self.geom, r, e, self.material, self.oracle.form_factor_tolerance
+                )
+            else:
+                out[:, :, at] = lk.far_coefficients(
+                    self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, gradients=run < 2
+                )
+            seconds[run == 4] += time.perf_counter() - t
+        return seconds
+
+    def _refine(self):
+        t = time.perf_counter()
+        far, cubature, near, tested = lk.refine(self.tree, self.geom, self.material, self.oracle)
+        links = lk.arrange(self.tree.n_leaves, far, cubature, near, by_receiver=self.mode != "on-the-fly")
+        return links, tested, time.perf_counter() - t
+
+    def _stats(self, links, tested, seconds_refine, seconds, recomputed, new_links):
+        near = int(links.bounds[-1] - links.bounds[-2])
+        return dict(
+            tested=tested,
+            far_links=links.count - near,
+            near_links=near,
+            links=links.count,
+            recomputed=recomputed,
+            new_links=new_links,
+            seconds_refine=seconds_refine,
+            seconds_far=seconds[0],
+            seconds_near=seconds[1],
         )
-        t1 = time.perf_counter()
-        if self.near_field == "point":
-            point = np.zeros(near.shape[0], dtype=bool)
-            near_coef = lk.far_coefficients(
-                self.tree, self.geom, self._triangles_mm, near[:, 0], near[:, 1], point, self.material
-            )[0].T
-        else:
-            near_coef = lk.near_coefficients(
-                self.tree,
-                self._triangles_mm,
-                self.geom,
-                near[:, 0],
-                near[:, 1],
-                self.material,
-                self.oracle.form_factor_tolerance,
-            )
-        return far_coef, near_coef, t1 - t0, time.perf_counter() - t1
 
     def _link(self):
         """Refine and compute every coefficient (render and on-the-fly)."""
-        t0 = time.perf_counter()
-        far, cubature, near, tested = lk.refine(self.tree, self.geom, self.material, self.oracle)
-        t1 = time.perf_counter()
-        far_coef, near_coef, t_far, t_near = self._coefficients(far, cubature, near)
-        links = lk.Links(far[:, 0], far[:, 1], far_coef, near[:, 0], near[:, 1], near_coef, cubature)
-        self._link_stats = dict(
-            tested=tested,
-            far_links=far.shape[0],
-            near_links=near.shape[0],
-            links=links.count,
-            recomputed=links.count,
-            new_links=links.count,
-            seconds_refine=t1 - t0,
-            seconds_far=t_far,
-            seconds_near=t_near,
-        )
+        links, tested, t_refine = self._refine()
+        seconds = self._coefficients(links)
+        self._link_stats = self._stats(links, tested, t_refine, seconds, links.count, links.count)
         return links
 
     def _relink(self):
@@ -216,49 +227,29 @@ class SubsurfaceSolver:
         change them beyond a tenth of the tolerance since they were computed,
         recompute the rest (at most ``update_budget``, stalest first)."""
         old = self._links
-        t0 = time.perf_counter()
-        far, cubature, near, tested = lk.refine(self.tree, self.geom, self.material, self.oracle)
-        t1 = time.perf_counter()
+        links, tested, t_refine = self._refine()
         n = self.tree.n_nodes
-        far_key = far[:, 0] * n + far[:, 1] + n * n * cubature
-        near_key = near[:, 0] * n + near[:, 1]
-        far_coef = np.zeros((7, 3, far.shape[0]))
-        near_coef = np.zeros((near.shape[0], 3))
-        missing_far = _reuse(
-            old.far_recv * n + old.far_emit + n * n * old.cubature, old.far_coef, far_key, far_coef, axis=-1
+        old_key = (old.kind * n + old.recv) * n + old.emit
+        new_key = (links.kind * n + links.recv) * n + links.emit
+        kc, old_kc = int(links.bounds[2]), int(old.bounds[2])
+        missing = np.concatenate(
+            [
+                _reuse(old_key[:old_kc], old.cluster_coef, new_key[:kc], links.cluster_coef),
+                _reuse(old_key[old_kc:], old.leaf_coef, new_key[kc:], links.leaf_coef),
+            ]
         )
-        missing_near = _reuse(old.near_recv * n + old.near_emit, old.near_coef, near_key, near_coef)
         moved = lk.node_motion(self._reference, self.geom, self.material)
-        stale_far = lk.staleness(self.geom, moved, far[:, 0], far[:, 1], self.material)
-        stale_near = lk.staleness(self.geom, moved, near[:, 0], near[:, 1], self.material)
-        limit = 0.1 * self.oracle.relative
-        redo_far = missing_far | (stale_far > limit)
-        redo_near = missing_near | (stale_near > limit)
+        stale = lk.staleness(self.geom, moved, links.recv, links.emit, self.material)
+        redo = missing | (stale > 0.1 * self.oracle.relative)
         if self.update_budget is not None:
-            redo_far, redo_near = _budget(
-                redo_far, missing_far, stale_far, redo_near, missing_near, stale_near, int(self.update_budget)
-            )
-        f, j = np.flatnonzero(redo_far), np.flatnonzero(redo_near)
-        fc, nc, t_far, t_near = self._coefficients(far[f], cubature[f], near[j])
-        far_coef[:, :, f], near_coef[j] = fc, nc
+            redo = _budget(redo, missing, stale, int(self.update_budget))
+        seconds = self._coefficients(links, redo)
         # Nodes none of whose links kept an old coefficient are fresh again.
         kept = np.zeros(n, dtype=bool)
-        for recv, emit, redo in ((far[:, 0], far[:, 1], redo_far), (near[:, 0], near[:, 1], redo_near)):
-            kept[recv[~redo]] = True
-            kept[emit[~redo]] = True
+        kept[links.recv[~redo]] = True
+        kept[links.emit[~redo]] = True
         lk.refresh(self._reference, self.geom, ~kept)
-        links = lk.Links(far[:, 0], far[:, 1], far_coef, near[:, 0], near[:, 1], near_coef, cubature)
-        self._link_stats = dict(
-            tested=tested,
-            far_links=far.shape[0],
-            near_links=near.shape[0],
-            links=links.count,
-            recomputed=f.size + j.size,
-            new_links=int(missing_far.sum() + missing_near.sum()),
-            seconds_refine=t1 - t0,
-            seconds_far=t_far,
-            seconds_near=t_near,
-        )
+        self._link_stats = self._stats(links, tested, t_refine, seconds, int(redo.sum()), int(missing.sum()))
         return links
 
     # -- evaluation --------------------------------------------------------------
@@ -319,12 +310,20 @@ class SubsurfaceSolver:
     def _evaluate(self, links, E, per_leaf=False):
         E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
         n, L = self.tree.n_nodes, self.tree.n_leaves
-        E_node = pull_up(self.tree, self.geom, E_leaf)
-        g = self._gather_plan(links)
-        # Leaf receivers need only the value; clusters also their gradients.
-        acc = gather(g["c_recv"], g["c_emit"], g["c_rows"], E_node, n, g["c_starts"])
-        B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal)
-        B_leaf += gather(g["l_recv"], g["l_emit"], g["l_rows"], E_node, L, g["l_starts"])[:, 0]
+        E_channels = np.ascontiguousarray(pull_up(self.tree, self.geom, E_leaf).T)
+        starts = self._gather_starts(links)
+        # Cluster receivers take all 7 coefficients; leaves the value only.
+        acc = np.zeros((n, 7, 3))
+        leaf = np.zeros((L, 1, 3))
+        for run in range(len(lk.RUNS)):
+            lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
+            if run < 2:
+                rows, out = links.cluster_coef[:, :, lo:hi], acc
+            else:
+                kc = int(links.bounds[2])
+                rows, out = links.leaf_coef[None, :, lo - kc : hi - kc], leaf
+            gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out, starts[run])
+        B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal) + leaf[:, 0]
         self._B_leaf = B_leaf
         if per_leaf:
             return np.maximum(B_leaf[self._slot], 0.0)
@@ -336,40 +335,21 @@ class SubsurfaceSolver:
             )
         return np.maximum(B, 0.0)
 
-    def _gather_plan(self, links):
-        """Links regrouped for the gather: far links with cluster receivers
-        (all 7 coefficients) and those with leaf receivers (the value only,
-        with the near links), as contiguous rows (see ``evaluate.gather``);
-        sorted by receiver and kept with the links, except in on-the-fly mode
-        where they are used once."""
-        plan = getattr(links, "_plan", None)
-        if plan is not None:
-            return plan
-        L = self.tree.n_leaves
-        leaf = links.far_recv < L
-        c, lf = np.flatnonzero(~leaf), np.flatnonzero(leaf)
-        # np.take keeps the rows contiguous (a boolean index on the last axis
-        # would make the link axis the outermost in memory).
-        groups = {
-            "c": (links.far_recv[c], links.far_emit[c], np.take(links.far_coef, c, axis=-1)),
-            "l": (
-                np.concatenate([links.far_recv[lf], links.near_recv]),
-                np.concatenate([links.far_emit[lf], links.near_emit]),
-                np.concatenate([np.take(links.far_coef[0], lf, axis=-1), links.near_coef.T], axis=1)[None],
-            ),
-        }
-        keep = self.mode != "on-the-fly"
-        plan = {}
-        for key, (recv, emit, rows) in groups.items():
-            starts = None
-            if keep:
-                order = np.argsort(recv, kind="stable")
-                recv, emit, rows = recv[order], emit[order], np.take(rows, order, axis=-1)
-                starts = np.flatnonzero(np.r_[True, recv[1:] != recv[:-1]]) if recv.size else None
-            plan.update({f"{key}_recv": recv, f"{key}_emit": emit, f"{key}_starts": starts, f"{key}_rows": rows})
-        if keep:
-            links._plan = plan
-        return plan
+    def _gather_starts(self, links):
+        """Where each receiver's links begin in each run (for ``reduceat``),
+        when the links are kept (sorted by receiver within runs, see
+        ``links.arrange``); kept with them. None per run in on-the-fly mode,
+        where the links are used once (the gather bincounts)."""
+        if self.mode == "on-the-fly":
+            return [None] * len(lk.RUNS)
+        starts = getattr(links, "_starts", None)
+        if starts is None:
+            starts = []
+            for run in range(len(lk.RUNS)):
+                r = links.recv[links.bounds[run] : links.bounds[run + 1]]
+                starts.append(np.flatnonzero(np.r_[True, r[1:] != r[:-1]]) if r.size else None)
+            links._starts = starts
+        return starts
 
     def vertex_radiosity(self, irradiance):
         """B (V, 3) at vertices: the area-weighted average of the faces around
@@ -383,33 +363,26 @@ class SubsurfaceSolver:
         return vertex_average(self._leaf_faces, self._leaf_vertices_mm.shape[0], B_fine, a)[: len(self.vertices)]
 
 
-def _reuse(old_keys, old_values, new_keys, out, axis=0):
-    """Copy into ``out`` the values of links kept from before (matched by key;
-    links along ``axis``); returns the mask of new links that had none."""
+def _reuse(old_keys, old_values, new_keys, out):
+    """Copy into ``out`` (..., k) the values (..., k_old) of links kept from
+    before (matched by key); returns the mask (k,) of new links that had
+    none."""
+    if old_keys.size == 0:
+        return np.ones(new_keys.shape, dtype=bool)
     order = np.argsort(old_keys)
     sk = old_keys[order]
-    pos = np.minimum(np.searchsorted(sk, new_keys), max(sk.size - 1, 0))
-    found = (sk.size > 0) & (sk[pos] == new_keys) if sk.size else np.zeros(new_keys.shape, dtype=bool)
-    src = np.take(old_values, order[pos[found]], axis=axis)
-    idx = np.flatnonzero(found)
-    if axis == 0:
-        out[idx] = src
-    else:
-        out[..., idx] = src
+    pos = np.minimum(np.searchsorted(sk, new_keys), sk.size - 1)
+    found = sk[pos] == new_keys
+    out[..., np.flatnonzero(found)] = np.take(old_values, order[pos[found]], axis=-1)
     return ~found
 
 
-def _budget(redo_far, todo_far, stale_far, redo_near, todo_near, stale_near, budget):
+def _budget(redo, missing, stale, budget):
     """At most ``budget`` recomputations: links without a coefficient first,
     then the stalest."""
-    need = int(todo_far.sum() + todo_near.sum())
-    left = max(budget - need, 0)
-    stale = np.concatenate(
-        [np.where(redo_far & ~todo_far, stale_far, -1.0), np.where(redo_near & ~todo_near, stale_near, -1.0)]
-    )
-    pick = np.zeros(stale.shape, dtype=bool)
-    cand = np.flatnonzero(stale > 0)
+    left = max(budget - int(missing.sum()), 0)
+    cand = np.flatnonzero(redo & ~missing)
+    pick = missing.copy()
     if cand.size and left:
         pick[cand[np.argsort(-stale[cand])[:left]]] = True
-    nf = redo_far.shape[0]
-    return todo_far | pick[:nf], todo_near | pick[nf:]
+    return pick

@@ -22,11 +22,12 @@ def test_links_cover_every_pair_of_leaves_once(tolerance):
     far, _, near, _ = lk.refine(tree, g, m, lk.Oracle.from_tolerance(tolerance))
     coef = np.zeros((7, 3, far.shape[0]))
     coef[0] = g.area[far[:, 1]]
-    n = tree.n_nodes
-    ones = np.ones((n, 3))
-    B = push_down(tree, g, gather(far[:, 0], far[:, 1], coef, ones, n), g.normal[: tree.n_leaves])
+    n, L = tree.n_nodes, tree.n_leaves
+    ones = np.ones((3, n))
+    acc = gather(far[:, 0], far[:, 1], coef, ones, np.zeros((n, 7, 3)))
+    B = push_down(tree, g, acc, g.normal[:L])
     near_rows = (g.area[near[:, 1], None] * np.ones(3)).T[None]
-    B += gather(near[:, 0], near[:, 1], near_rows, ones, tree.n_leaves)[:, 0]
+    B += gather(near[:, 0], near[:, 1], near_rows, ones, np.zeros((L, 1, 3)))[:, 0]
     np.testing.assert_allclose(B, g.area[tree.root], rtol=1e-12)
     assert near.shape[0] < tree.n_leaves**2 / 4  # and the hierarchy did link far pairs coarsely
 
@@ -54,7 +55,10 @@ def test_far_coefficients_match_the_form_factor_sum_where_far():
     m = Material.preset("skimmilk")
     oracle = lk.Oracle.from_tolerance(0.05)
     far, cub, _, _ = lk.refine(tree, g, m, oracle)
-    coef = lk.far_coefficients(tree, g, tri, far[:, 0], far[:, 1], cub, m)
+    coef = np.zeros((7, 3, len(far)))
+    for flag in (False, True):
+        i = np.flatnonzero(cub == flag)
+        coef[:, :, i] = lk.far_coefficients(tree, g, tri, far[i, 0], far[i, 1], flag, m)
     rng = np.random.default_rng(0)
     checked = 0
     for i in rng.permutation(len(far))[:200]:
