@@ -79,13 +79,15 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
     w2 = wobble(v, 0.3)
     if "on-the-fly" in modes:
         s = SubsurfaceSolver(v, f, material, mode="on-the-fly", **kw)
-        tracemalloc.start()
         t = time.perf_counter()
         B = s.face_radiosity(E)
         out["on-the-fly"] = time.perf_counter() - t
+        out["B"], out["stats"] = B, dict(s.stats)
+        # Memory in a second solve: tracing slows numpy's allocations.
+        tracemalloc.start()
+        s.face_radiosity(E)
         out["peak_MB"] = tracemalloc.get_traced_memory()[1] / 1e6
         tracemalloc.stop()
-        out["B"], out["stats"] = B, dict(s.stats)
     if "incremental" in modes:
         s = SubsurfaceSolver(w, f, material, mode="incremental", **kw)
         s.face_radiosity(E)

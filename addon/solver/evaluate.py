@@ -24,7 +24,7 @@ def gather(recv, emit, rows, E_channels, out, starts=None):
     contiguous (numpy is several times slower on a (k, c, 3) layout, whose
     inner loops run over 3 elements); E_channels (3, n): irradiance per
     channel, contiguous (``np.take`` from it is ten times faster than
-    indexing rows of an (n, 3) array).
+    indexing rows of an (n, 3) array), of the dtype of ``rows``.
     ``starts`` (g,): where each receiver's run begins if the links are
     sorted by receiver, to sum runs with ``reduceat``; else one bincount per
     row.

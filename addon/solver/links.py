@@ -88,6 +88,9 @@ class SolidAngleOracle:
     form_factor_tolerance: float = 1e-3
 
 
+# Kept coefficients are single precision (computed in double): their
+# rounding (6e-8) is far below any tolerance, and memory and gather time halve.
+COEF_DTYPE = np.float32
 RUNS = ("cluster point", "cluster cubature", "leaf point", "leaf cubature", "near")
 
 
@@ -104,10 +107,10 @@ class Links:
         Node indices; run i is ``[bounds[i], bounds[i + 1])``, sorted by
         receiver within it when the links are kept (``arrange``).
     bounds : (6,) int64
-    cluster_coef : (7, 3, bounds[2]) float64
+    cluster_coef : (7, 3, bounds[2]) float32
         Per coefficient, channel and link, per unit irradiance of the emitter
         (rows contiguous over links, as the gather wants).
-    leaf_coef : (3, k - bounds[2]) float64
+    leaf_coef : (3, k - bounds[2]) float32
     """
 
     recv: np.ndarray
@@ -142,7 +145,8 @@ def arrange(n_leaves, far, cubature, near, by_receiver):
     order = np.argsort(key, kind="stable")
     bounds = np.searchsorted(kind[order], np.arange(len(RUNS) + 1))
     k, kc = recv.shape[0], int(bounds[2])
-    return Links(recv[order], emit[order], bounds, np.zeros((7, 3, kc)), np.zeros((3, k - kc)))
+    coef = (np.zeros((7, 3, kc), dtype=COEF_DTYPE), np.zeros((3, k - kc), dtype=COEF_DTYPE))
+    return Links(recv[order], emit[order], bounds, *coef)
 
 
 def refine(tree, geom, material, oracle):
@@ -200,9 +204,7 @@ def _badness_blocks(geom, is_leaf, r, e, material, oracle):
     bad_e, bad_r, cubature = np.empty(k), np.empty(k), np.empty(k, dtype=bool)
 
     def block(lo, hi):
-        bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = link_badness(
-            geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle
-        )
+        bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = link_badness(geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle)
 
     _for_blocks(block, k, _BLOCK)
     return bad_e, bad_r, cubature
@@ -310,10 +312,10 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
     return bad_e, bad_r, cubature
 
 
-def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=True):
+def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=True, out=None):
     """Coefficients (7, 3, k) of far links (``Links.cluster_coef``), or
     (1, 3, k) without ``gradients`` (leaf receivers, evaluated at their own
-    centroid).
+    centroid); written into ``out`` if given.
 
     An emitter is its centroid with a second-order correction from its second
     moment M, or, if ``cubature`` (bool, for all k links), its triangle's
@@ -330,7 +332,8 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
     from .form_factor import _CUBATURE_BARY, _CUBATURE_W
 
     k = r.shape[0]
-    out = np.zeros((7 if gradients else 1, 3, k))
+    if out is None:
+        out = np.empty((7 if gradients else 1, 3, k))
 
     def block(lo, hi):
         rr, ee = r[lo:hi], e[lo:hi]
@@ -345,7 +348,7 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
         else:
             pts = np.take(geom.centroid, ee, axis=0)[:, None, :]
             w, M = np.take(geom.area, ee)[:, None], np.take(geom.second_moment, ee, axis=0)
-        out[:, :, lo:hi] = _sampled(
+        _sampled(
             np.take(geom.centroid, rr, axis=0),
             np.take(geom.normal, rr, axis=0),
             pts,
@@ -353,7 +356,7 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
             np.take(geom.normal, ee, axis=0),
             M,
             material,
-            gradients,
+            out[:, :, lo:hi],
         )
 
     # Blocks small enough for the temporaries to stay in cache (3x faster).
@@ -361,10 +364,11 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
     return out
 
 
-def _sampled(x, N, y, A, n_e, M, material, gradients=True):
-    """Far-link coefficients (7, 3, k), or (1, 3, k) without ``gradients``,
-    from emitter sample points y (k, q, 3) of weights A (k, q) on a plane of
-    normal n_e (k, 3) (and, for single points, second moments M (k, 6)). The pole clearance from the emitter's plane is that
+def _sampled(x, N, y, A, n_e, M, material, coef):
+    """Far-link coefficients into ``coef`` (7, 3, k), or (1, 3, k) for values
+    only, from emitter sample points y (k, q, 3) of weights A (k, q) on a
+    plane of normal n_e (k, 3) (and, for single points, second moments
+    M (k, 6)). The pole clearance from the emitter's plane is that
     of ``form_factor`` (``dipole.POLE_CLEARANCE``).
 
     With ``D = y - x``, pole p at ``x + c_p N`` sees ``y`` at
@@ -388,7 +392,7 @@ def _sampled(x, N, y, A, n_e, M, material, gradients=True):
         DMN = np.sum(Dk * MN, axis=0)[:, None]
         NMN = np.sum(Nk * MN, axis=0)[:, None]
         trM = (M[:, 0] + M[:, 1] + M[:, 2])[:, None]
-    coef = np.zeros((7 if gradients else 1, 3, k))
+    gradients = coef.shape[0] == 7
     scale = material.alpha_prime / (4.0 * np.pi)
     for ch in range(3):
         U = np.zeros(dd.shape)  # sum over the channel's poles of A f'/s
@@ -442,10 +446,11 @@ def _sym_mul(M, v):
     )
 
 
-def near_coefficients(tree, triangles, geom, r, e, material, tolerance):
+def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None):
     """Form factors (3, j) of near links: emitter leaf triangle at the receiver
-    leaf's centroid and normal (mm)."""
-    out = np.empty((3, r.shape[0]))
+    leaf's centroid and normal (mm); written into ``out`` if given."""
+    if out is None:
+        out = np.empty((3, r.shape[0]))
 
     def block(lo, hi):
         tri = triangles[np.take(tree.order, e[lo:hi])]

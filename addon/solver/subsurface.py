@@ -171,6 +171,7 @@ class SubsurfaceSolver:
         """Fill in the coefficients of ``links`` (all, or those where ``redo``
         (k,) is set); returns the seconds spent on far and on near links."""
         seconds = [0.0, 0.0]
+        kc = int(links.bounds[2])
         for run in range(len(lk.RUNS)):
             lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
             idx = slice(lo, hi) if redo is None else lo + np.flatnonzero(redo[lo:hi])
@@ -179,18 +180,24 @@ class SubsurfaceSolver:
                 continue
             t = time.perf_counter()
             if run < 2:
-                out, at = links.cluster_coef, idx
+                store, at = links.cluster_coef, idx
             else:
-                out = links.leaf_coef[None]
-                at = slice(lo - links.bounds[2], hi - links.bounds[2]) if redo is None else idx - links.bounds[2]
+                store = links.leaf_coef[None]
+                at = slice(lo - kc, hi - kc) if redo is None else idx - kc
+            # Contiguous runs are written in place; subsets through a copy.
+            out = store[:, :, at] if redo is None else None
             if run == 4 and self.near_field == "form factor":
-                out[0][:, at] = lk.near_coefficients(
-                    self.tree, self._triangles_mm, self.geom, r, e, self.material, self.oracle.form_factor_tolerance
-                )
+                tol = self.oracle.form_factor_tolerance
+                into = None if out is None else out[0]
+                out = lk.near_coefficients(self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, into)[
+                    None
+                ]
             else:
-                out[:, :, at] = lk.far_coefficients(
-                    self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, gradients=run < 2
+                out = lk.far_coefficients(
+                    self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, run < 2, out
                 )
+            if redo is not None:
+                store[:, :, at] = out
             seconds[run == 4] += time.perf_counter() - t
         return seconds
 
@@ -310,7 +317,8 @@ class SubsurfaceSolver:
     def _evaluate(self, links, E, per_leaf=False):
         E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
         n, L = self.tree.n_nodes, self.tree.n_leaves
-        E_channels = np.ascontiguousarray(pull_up(self.tree, self.geom, E_leaf).T)
+        # In the coefficients' precision: a mixed product is twice as slow.
+        E_channels = np.ascontiguousarray(pull_up(self.tree, self.geom, E_leaf).T, dtype=lk.COEF_DTYPE)
         starts = self._gather_starts(links)
         # Cluster receivers take all 7 coefficients; leaves the value only.
         acc = np.zeros((n, 7, 3))

@@ -48,8 +48,11 @@ def test_modes_agree_and_incremental_equals_from_scratch():
     E = sun(v, f)
     solvers = {mode: SubsurfaceSolver(v, f, m, mode=mode) for mode in MODES}
     first = {mode: s.face_radiosity(E) for mode, s in solvers.items()}
+    # Same links and coefficients; kept in single precision and summed in
+    # another order (links.COEF_DTYPE), so equal to rounding.
+    same = 1e-5
     for mode in MODES:
-        np.testing.assert_allclose(first[mode], first["on-the-fly"], rtol=1e-12)
+        np.testing.assert_allclose(first[mode], first["on-the-fly"], rtol=same)
     for t in (0.2, 0.25, 0.6):
         w = _bend(v, t)
         B = {}
@@ -57,7 +60,7 @@ def test_modes_agree_and_incremental_equals_from_scratch():
             s.update_geometry(w)
             B[mode] = s.face_radiosity(E)
         # From scratch on the same tree (built once per topology): on-the-fly.
-        np.testing.assert_allclose(B["render"], B["on-the-fly"], rtol=1e-12)
+        np.testing.assert_allclose(B["render"], B["on-the-fly"], rtol=same)
         # Kept coefficients may lag by a tenth of the tolerance.
         assert np.max(np.abs(B["incremental"] - B["on-the-fly"]) / B["on-the-fly"]) < 0.01
         # A new solver builds its tree on the bent mesh: the same answer within the tolerance.
