@@ -14,6 +14,7 @@ import itertools
 import sys
 import time
 import tracemalloc
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +54,8 @@ def reference(name, v, f, E, receivers, material=MARBLE):
     """Brute-force B at ``receivers`` (cached in .cache/), and the seconds a
     brute-force solve of every face takes, timed on 40 receivers in this run."""
     CACHE.mkdir(exist_ok=True)
-    path = CACHE / f"bf_{name}_{len(f)}_{len(receivers)}.npy"
+    which = zlib.crc32(np.asarray(receivers, dtype=np.int64).tobytes())
+    path = CACHE / f"bf_{name}_{len(f)}_{len(receivers)}_{which:08x}.npy"
     if path.exists():
         B = np.load(path)
     else:

@@ -483,10 +483,20 @@ def _narrow_strip(c, lo, hi):
 
 def _g_integrand(v, S, h, sigma, q0):
     """[1 + h (1 - e^{-sigma delta})/delta] / (2h + delta), delta = s - h."""
-    e = np.exp(0.5 * v)
-    sh = e - 1.0 / e
-    delta = q0 + 0.5 * S * sh * sh
-    return (1.0 - h * np.expm1(-sigma * delta) / delta) / (2.0 * h + delta)
+    sh = np.exp(0.5 * v)
+    sh -= 1.0 / sh
+    sh *= sh
+    sh *= 0.5 * S
+    delta = sh
+    delta += q0
+    f = -sigma * delta
+    np.expm1(f, out=f)
+    f *= h
+    f /= delta
+    np.subtract(1.0, f, out=f)
+    delta += 2.0 * h
+    f /= delta
+    return f
 
 
 def _g_form(R, t1, t2, h, z, sigma, diam, tol):
@@ -528,10 +538,20 @@ def _g_form(R, t1, t2, h, z, sigma, diam, tol):
 
 def _outside_integrand(u, a, h2, sigma, s_near):
     """e^{-sigma (s - s_near)} / (s cosh u), s^2 = h^2 + a^2 cosh^2 u."""
-    e = np.exp(u)
-    ch = 0.5 * (e + 1.0 / e)
-    s = np.sqrt(h2 + (a * ch) ** 2)
-    return np.exp(-sigma * (s - s_near)) / (s * ch)
+    # In place: the quadrature nodes are the bulk of the form factor's work.
+    ch = np.exp(u)
+    ch += 1.0 / ch
+    ch *= 0.5
+    s = a * ch
+    s *= s
+    s += h2
+    np.sqrt(s, out=s)
+    f = s - s_near
+    f *= -sigma
+    np.exp(f, out=f)
+    s *= ch
+    f /= s
+    return f
 
 
 def _outside_form(R, t1, t2, h, z, sigma, s_near, diam, tol):

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .dipole import POLE_CLEARANCE, pole_offsets, pole_term
-from .form_factor import form_factor
+from .form_factor import form_factor, form_factor_point
 
 # Links per block in coefficient computations.
 _BLOCK = 8192
@@ -446,9 +446,11 @@ def _sym_mul(M, v):
     )
 
 
-def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None):
+def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None, point=False):
     """Form factors (3, j) of near links: emitter leaf triangle at the receiver
-    leaf's centroid and normal (mm); written into ``out`` if given."""
+    leaf's centroid and normal (mm); written into ``out`` if given. With
+    ``point``, one plain point sample instead (``form_factor_point``, as the
+    paper's Table 5 compares)."""
     if out is None:
         out = np.empty((3, r.shape[0]))
 
@@ -456,7 +458,8 @@ def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None
         tri = triangles[np.take(tree.order, e[lo:hi])]
         x = np.take(geom.centroid, r[lo:hi], axis=0)
         N = _unit(np.take(geom.normal, r[lo:hi], axis=0))
-        out[:, lo:hi] = form_factor(tri, x, N, material, 1.0, tolerance).T
+        F = form_factor_point(tri, x, N, material) if point else form_factor(tri, x, N, material, 1.0, tolerance)
+        out[:, lo:hi] = F.T
 
     _for_blocks(block, r.shape[0], _BLOCK // 2)
     return out

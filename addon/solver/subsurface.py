@@ -71,7 +71,7 @@ class SubsurfaceSolver:
     near_field : {"form factor", "point"}
         How near links are integrated: the semi-analytic form factor, or (for
         comparison, as in the paper's Table 5) one point sample at the
-        emitter's centroid with its second-moment correction.
+        emitter's centroid (``form_factor_point``).
     """
 
     def __init__(
@@ -186,12 +186,11 @@ class SubsurfaceSolver:
                 at = slice(lo - kc, hi - kc) if redo is None else idx - kc
             # Contiguous runs are written in place; subsets through a copy.
             out = store[:, :, at] if redo is None else None
-            if run == 4 and self.near_field == "form factor":
-                tol = self.oracle.form_factor_tolerance
+            if run == 4:
+                tol, point = self.oracle.form_factor_tolerance, self.near_field == "point"
                 into = None if out is None else out[0]
-                out = lk.near_coefficients(self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, into)[
-                    None
-                ]
+                args = (self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, into, point)
+                out = lk.near_coefficients(*args)[None]
             else:
                 out = lk.far_coefficients(
                     self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, run < 2, out
