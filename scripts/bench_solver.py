@@ -50,6 +50,17 @@ def wobble(v, t, amplitude=0.5):
     return v + amplitude * np.sin(c[:, [1, 2, 0]] / 12.0 + t)
 
 
+def bend(v, t, part=0.15, amplitude=3.0):
+    """A pose: the last ``part`` of the mesh along its longest axis bends
+    sideways, up to ``t * amplitude`` mm at its tip, the rest stays."""
+    axis = int(np.argmax(np.ptp(v, axis=0)))
+    x = v[:, axis]
+    cut = np.quantile(x, 1.0 - part)
+    out = v.copy()
+    out[:, (axis + 1) % 3] += t * amplitude * (np.maximum(x - cut, 0.0) / (x.max() - cut)) ** 2
+    return out
+
+
 def reference(name, v, f, E, receivers, material=MARBLE):
     """Brute-force B at ``receivers`` (cached in .cache/), and the seconds a
     brute-force solve of every face takes, timed on 40 receivers in this run."""
@@ -98,6 +109,15 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
         s.face_radiosity(E)
         out["incremental"] = time.perf_counter() - t
         out["incremental_recomputed"] = s.stats["recomputed"] / max(s.stats["links"], 1)
+        # A pose: one end bends further each frame; the second frame is timed.
+        s = SubsurfaceSolver(v, f, material, mode="incremental", **kw)
+        s.face_radiosity(E)
+        for step in (1.0, 1.2):
+            s.update_geometry(bend(v, step))
+            t = time.perf_counter()
+            s.face_radiosity(E)
+        out["pose"] = time.perf_counter() - t
+        out["pose_recomputed"] = s.stats["recomputed"] / max(s.stats["links"], 1)
     if "render" in modes:
         s = SubsurfaceSolver(v, f, material, mode="render", **kw)
         s.face_radiosity(E)
@@ -107,7 +127,7 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
             s.face_radiosity(E * (1.0 + 0.1 * k))
             best = min(best, time.perf_counter() - t)
         out["render"] = best
-        out["links_MB"] = s._links.nbytes / 1e6
+        out["links_MB"] = sum(p.nbytes for p in s._links) / 1e6
     return out
 
 
@@ -134,14 +154,16 @@ def main():
     out()
     out("Light: a sun plus 10% sky, per face. Errors of per-face B against `brute_force_radiosity` (all faces up")
     out("to 8K triangles, else 300 random receivers). Incremental: one frame of a whole-mesh wobble (every vertex")
-    out("moves up to 0.5 mm); render: a new irradiance. Memory: the link set, and the peak traced by tracemalloc")
-    out("during an on-the-fly solve.")
+    out("moves up to 0.5 mm); incremental, pose: the second frame of a bend of the mesh's last 15% along its")
+    out("longest axis (0.6 mm more at the tip); render: a new irradiance. Memory: the link set, and the peak")
+    out("traced by tracemalloc during an on-the-fly solve.")
     out()
     out(
-        "| mesh | triangles | links | links / tri | on-the-fly ms | incremental ms (recomputed) | render ms |"
+        "| mesh | triangles | links | links / tri | on-the-fly ms | incremental ms (recomputed) |"
+        " incremental, pose ms (recomputed) | render ms |"
         " links MB | peak MB | RMS err | max err | brute force s | speed-up |"
     )
-    out("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    out("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for name, v, f in cases:
         E = lighting(v, f)
@@ -153,18 +175,28 @@ def main():
         rms, mx = errors(res["B"][receivers], R)
         st = res["stats"]
         rows.append(
-            (name, len(f), st["links"], res["on-the-fly"], res.get("incremental", np.nan), res.get("render", np.nan))
+            (
+                name,
+                len(f),
+                st["links"],
+                res["on-the-fly"],
+                res.get("incremental", np.nan),
+                res.get("render", np.nan),
+                res.get("pose", np.nan),
+            )
         )
         inc = (
             f"{res['incremental'] * 1e3:.0f} ({100 * res['incremental_recomputed']:.0f}%)"
             if "incremental" in res
             else "-"
         )
+        pose = f"{res['pose'] * 1e3:.0f} ({100 * res['pose_recomputed']:.0f}%)" if "pose" in res else "-"
         ren = f"{res['render'] * 1e3:.0f}" if "render" in res else "-"
         mb = f"{res['links_MB']:.0f}" if "links_MB" in res else "-"
         out(
             f"| {name} | {len(f)} | {st['links'] / 1e6:.2f}M | {st['links_per_face']:.0f} | "
-            f"{res['on-the-fly'] * 1e3:.0f} | {inc} | {ren} | {mb} | {res['peak_MB']:.0f} | {rms:.1e} | {mx:.1e} |"
+            f"{res['on-the-fly'] * 1e3:.0f} | {inc} | {pose} | {ren} | {mb} | {res['peak_MB']:.0f} | "
+            f"{rms:.1e} | {mx:.1e} |"
             f" {bf_full:.0f} | {bf_full / res['on-the-fly']:.0f}x |"
         )
     out()
@@ -247,7 +279,7 @@ def write_docs(lines, rows, sweep):
     img.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     F = [r[1] for r in rows]
-    for col, label in ((3, "on-the-fly"), (4, "incremental"), (5, "render")):
+    for col, label in ((3, "on-the-fly"), (4, "incremental (whole mesh)"), (6, "incremental (pose)"), (5, "render")):
         ax[0].loglog(F, [r[col] for r in rows], "o-", label=label)
     ax[0].set_xlabel("triangles")
     ax[0].set_ylabel("seconds")

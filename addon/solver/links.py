@@ -111,6 +111,11 @@ class Links:
         Per coefficient, channel and link, per unit irradiance of the emitter
         (rows contiguous over links, as the gather wants).
     leaf_coef : (3, k - bounds[2]) float32
+    by_receiver : bool
+        Sorted by receiver within runs.
+    dead : (k,) bool
+        Links dropped by a local re-link (incremental mode): their
+        coefficients are zero and they count for nothing.
     """
 
     recv: np.ndarray
@@ -118,10 +123,24 @@ class Links:
     bounds: np.ndarray
     cluster_coef: np.ndarray
     leaf_coef: np.ndarray
+    by_receiver: bool = True
+    dead: np.ndarray = None
+
+    def __post_init__(self):
+        if self.dead is None:
+            self.dead = np.zeros(self.recv.shape[0], dtype=bool)
 
     @property
     def count(self):
-        return self.recv.shape[0]
+        """Live links."""
+        return self.recv.shape[0] - int(np.count_nonzero(self.dead))
+
+    def kill(self, idx):
+        """Drop links ``idx``: zero coefficients, marked dead."""
+        self.dead[idx] = True
+        kc = int(self.bounds[2])
+        self.cluster_coef[:, :, idx[idx < kc]] = 0.0
+        self.leaf_coef[:, idx[idx >= kc] - kc] = 0.0
 
     @property
     def kind(self):
@@ -146,11 +165,38 @@ def arrange(n_leaves, far, cubature, near, by_receiver):
     bounds = np.searchsorted(kind[order], np.arange(len(RUNS) + 1))
     k, kc = recv.shape[0], int(bounds[2])
     coef = (np.zeros((7, 3, kc), dtype=COEF_DTYPE), np.zeros((3, k - kc), dtype=COEF_DTYPE))
-    return Links(recv[order], emit[order], bounds, *coef)
+    return Links(recv[order], emit[order], bounds, *coef, by_receiver=by_receiver)
 
 
-def refine(tree, geom, material, oracle):
-    """Link set by level-synchronous refinement from (root, root).
+def concatenate(parts):
+    """One unsorted link set of the live links of ``parts`` (a list of
+    ``Links``), coefficients included."""
+    kinds = [np.flatnonzero(~p.dead & (p.kind == run)) for p in parts for run in range(len(RUNS))]
+    recv, emit, cluster, leaf, sizes = [], [], [], [], np.zeros(len(RUNS), dtype=np.int64)
+    for run in range(len(RUNS)):
+        for i, p in enumerate(parts):
+            idx = kinds[i * len(RUNS) + run]
+            recv.append(p.recv[idx])
+            emit.append(p.emit[idx])
+            sizes[run] += idx.size
+            if run < 2:
+                cluster.append(np.take(p.cluster_coef, idx, axis=-1))
+            else:
+                leaf.append(np.take(p.leaf_coef, idx - int(p.bounds[2]), axis=-1))
+    bounds = np.concatenate([[0], np.cumsum(sizes)])
+    return Links(
+        np.concatenate(recv),
+        np.concatenate(emit),
+        bounds,
+        np.concatenate(cluster, axis=-1),
+        np.concatenate(leaf, axis=-1),
+        by_receiver=False,
+    )
+
+
+def refine(tree, geom, material, oracle, start=None):
+    """Link set by level-synchronous refinement from (root, root), or from
+    the candidate links ``start`` (receivers (k,), emitters (k,)).
 
     Every candidate link of a round is tested at once; those that fail open
     the larger of the receiver and the emitter that is over budget and not a
@@ -170,9 +216,8 @@ def refine(tree, geom, material, oracle):
     """
     is_leaf = tree.is_leaf
     nchild = np.diff(tree.child_ptr)
-    r_cand = np.array([tree.root])
-    e_cand = np.array([tree.root])
-    far, cub, near = [], [], []
+    r_cand, e_cand = (np.array([tree.root]), np.array([tree.root])) if start is None else start
+    far, cub, near = [np.zeros((0, 2), dtype=np.int64)], [np.zeros(0, dtype=bool)], [np.zeros((0, 2), dtype=np.int64)]
     tested = 0
     while r_cand.size:
         tested += r_cand.size

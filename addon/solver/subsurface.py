@@ -24,6 +24,8 @@ from .reference import _check_irradiance
 
 DEFAULT_TOLERANCE = 0.1
 MODES = ("render", "incremental", "on-the-fly")
+# Parts a local re-link may accumulate before they are merged into one.
+_MAX_PARTS = 8
 HIERARCHIES = ("auto", "clusters", "subdivision")
 
 
@@ -206,13 +208,15 @@ class SubsurfaceSolver:
         links = lk.arrange(self.tree.n_leaves, far, cubature, near, by_receiver=self.mode != "on-the-fly")
         return links, tested, time.perf_counter() - t
 
-    def _stats(self, links, tested, seconds_refine, seconds, recomputed, new_links):
-        near = int(links.bounds[-1] - links.bounds[-2])
+    def _stats(self, parts, tested, seconds_refine, seconds, recomputed, new_links):
+        near = sum(int(np.count_nonzero(~p.dead[p.bounds[4] :])) for p in parts)
+        links = sum(p.count for p in parts)
         return dict(
             tested=tested,
-            far_links=links.count - near,
+            far_links=links - near,
             near_links=near,
-            links=links.count,
+            links=links,
+            parts=len(parts),
             recomputed=recomputed,
             new_links=new_links,
             seconds_refine=seconds_refine,
@@ -224,15 +228,35 @@ class SubsurfaceSolver:
         """Refine and compute every coefficient (render and on-the-fly)."""
         links, tested, t_refine = self._refine()
         seconds = self._coefficients(links)
-        self._link_stats = self._stats(links, tested, t_refine, seconds, links.count, links.count)
-        return links
+        self._link_stats = self._stats([links], tested, t_refine, seconds, links.count, links.count)
+        return [links]
 
-    def _relink(self):
-        """Incremental: re-run the oracle (which promotes and demotes links),
-        keep the coefficients of links whose nodes have not moved enough to
-        change them beyond a tenth of the tolerance since they were computed,
-        recompute the rest (at most ``update_budget``, stalest first)."""
-        old = self._links
+    def _relink(self, parts):
+        """Incremental: links for the moved geometry from the kept ``parts``
+        (a list of ``Links``). Stale links are those whose nodes moved enough
+        since their coefficients were computed to change them by more than a
+        tenth of the tolerance (``links.staleness``). When more than half are
+        stale (and there is no ``update_budget``), the whole oracle runs
+        again (``_relink_all``); otherwise only the stale links are
+        (``_relink_stale``)."""
+        if len(parts) > _MAX_PARTS:
+            parts = [lk.concatenate(parts)]
+        moved = lk.node_motion(self._reference, self.geom, self.material)
+        limit = 0.1 * self.oracle.relative
+        score = [lk.staleness(self.geom, moved, p.recv, p.emit, self.material) for p in parts]
+        stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
+        n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
+        if self.update_budget is None and n_stale > 0.5 * n_live:
+            return self._relink_all(parts, moved, limit)
+        if self.update_budget is not None:
+            stale = _budget(stale, score, int(self.update_budget))
+        return self._relink_stale(parts, stale)
+
+    def _relink_all(self, parts, moved, limit):
+        """Re-run the oracle from the root (which promotes and demotes links),
+        keep the coefficients of links that are not stale, recompute the
+        rest, in one part sorted by receiver."""
+        old = parts[0] if len(parts) == 1 and not parts[0].dead.any() else lk.concatenate(parts)
         links, tested, t_refine = self._refine()
         n = self.tree.n_nodes
         old_key = (old.kind * n + old.recv) * n + old.emit
@@ -244,19 +268,66 @@ class SubsurfaceSolver:
                 _reuse(old_key[old_kc:], old.leaf_coef, new_key[kc:], links.leaf_coef),
             ]
         )
-        moved = lk.node_motion(self._reference, self.geom, self.material)
         stale = lk.staleness(self.geom, moved, links.recv, links.emit, self.material)
-        redo = missing | (stale > 0.1 * self.oracle.relative)
-        if self.update_budget is not None:
-            redo = _budget(redo, missing, stale, int(self.update_budget))
+        redo = missing | (stale > limit)
         seconds = self._coefficients(links, redo)
-        # Nodes none of whose links kept an old coefficient are fresh again.
-        kept = np.zeros(n, dtype=bool)
-        kept[links.recv[~redo]] = True
-        kept[links.emit[~redo]] = True
+        self._refresh([links], [redo])
+        self._link_stats = self._stats([links], tested, t_refine, seconds, int(redo.sum()), int(missing.sum()))
+        return [links]
+
+    def _relink_stale(self, parts, stale):
+        """Re-test the stale links only (at most ``update_budget`` of them,
+        stalest first; the rest keep their coefficients until a later
+        update): those the oracle still accepts with the same emitter rule get
+        new coefficients in place; the others are dropped and refined again
+        from themselves, and the links that result form a new part. Links
+        that could now be coarser stay as they are (they are accurate, only
+        more than needed) until the next full re-link."""
+        t0 = time.perf_counter()
+        is_leaf = self.tree.is_leaf
+        restart, switch, tested = [], [], 0
+        for p, redo in zip(parts, stale, strict=True):
+            idx = np.flatnonzero(redo & (p.kind < 4))  # near links stay near
+            r, e = p.recv[idx], p.emit[idx]
+            tested += idx.size
+            bad_e, bad_r, cubature = lk._badness_blocks(self.geom, is_leaf, r, e, self.material, self.oracle)
+            ok = (bad_e <= 1.0) & (bad_r <= 1.0)
+            same = ok & (cubature == (p.kind[idx] % 2 == 1))
+            restart.append(np.stack([r[~ok], e[~ok]], axis=1))
+            switch.append(np.stack([r[ok & ~same], e[ok & ~same]], axis=1))
+            switch.append(cubature[ok & ~same])
+            p.kill(idx[~same])
+            redo[idx[~same]] = False
+        start = np.concatenate(restart)
+        far, cubature, near, more = lk.refine(
+            self.tree, self.geom, self.material, self.oracle, start=(start[:, 0], start[:, 1])
+        )
+        far = np.concatenate([far, *switch[0::2]])
+        cubature = np.concatenate([cubature, *switch[1::2]])
+        new = lk.arrange(self.tree.n_leaves, far, cubature, near, by_receiver=False)
+        t_refine = time.perf_counter() - t0
+        seconds = [0.0, 0.0]
+        for p, redo in [*zip(parts, stale, strict=True), (new, None)]:
+            seconds = np.add(seconds, self._coefficients(p, redo))
+        kept, masks = [], []
+        for p, m in [*zip(parts, stale, strict=True), (new, np.ones(new.recv.shape[0], dtype=bool))]:
+            if p.count:
+                kept.append(p)
+                masks.append(m)
+        self._refresh(kept, masks)
+        recomputed = sum(int(np.count_nonzero(m & ~p.dead)) for p, m in zip(kept, masks, strict=True))
+        self._link_stats = self._stats(kept, tested + more, t_refine, seconds, recomputed, new.count)
+        return kept
+
+    def _refresh(self, parts, redo):
+        """Nodes none of whose live links kept an old coefficient take the
+        current geometry as their reference."""
+        kept = np.zeros(self.tree.n_nodes, dtype=bool)
+        for p, r in zip(parts, redo, strict=True):
+            old = ~p.dead & ~r
+            kept[p.recv[old]] = True
+            kept[p.emit[old]] = True
         lk.refresh(self._reference, self.geom, ~kept)
-        self._link_stats = self._stats(links, tested, t_refine, seconds, int(redo.sum()), int(missing.sum()))
-        return links
 
     # -- evaluation --------------------------------------------------------------
 
@@ -288,16 +359,16 @@ class SubsurfaceSolver:
             "levels": self.levels,
         }
         t0 = time.perf_counter()
-        links = self._links
-        if self.mode == "on-the-fly" or links is None or (self._moved and self.mode == "render"):
-            links = self._link()
+        parts = self._links
+        if self.mode == "on-the-fly" or parts is None or (self._moved and self.mode == "render"):
+            parts = self._link()
             self._reference = lk.snapshot(self.geom)
         elif self._moved:
-            links = self._relink()
+            parts = self._relink(parts)
         self._moved = False
-        self._links = None if self.mode == "on-the-fly" else links
+        self._links = None if self.mode == "on-the-fly" else parts
         t1 = time.perf_counter()
-        B = self._evaluate(links, E, per_leaf)
+        B = self._evaluate(parts, E, per_leaf)
         t2 = time.perf_counter()
         self.stats.update(
             self._link_stats,
@@ -305,7 +376,7 @@ class SubsurfaceSolver:
             seconds_links=t1 - t0,
             seconds_gather=t2 - t1,
             seconds=t2 - t0,
-            links_per_face=links.count / len(self.faces),
+            links_per_face=self._link_stats["links"] / len(self.faces),
         )
         self._link_stats = dict(
             self._link_stats, recomputed=0, new_links=0, seconds_refine=0.0, seconds_far=0.0, seconds_near=0.0
@@ -313,23 +384,24 @@ class SubsurfaceSolver:
         self._geometry_seconds = 0.0
         return B
 
-    def _evaluate(self, links, E, per_leaf=False):
+    def _evaluate(self, parts, E, per_leaf=False):
         E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
         n, L = self.tree.n_nodes, self.tree.n_leaves
         # In the coefficients' precision: a mixed product is twice as slow.
         E_channels = np.ascontiguousarray(pull_up(self.tree, self.geom, E_leaf).T, dtype=lk.COEF_DTYPE)
-        starts = self._gather_starts(links)
         # Cluster receivers take all 7 coefficients; leaves the value only.
         acc = np.zeros((n, 7, 3))
         leaf = np.zeros((L, 1, 3))
-        for run in range(len(lk.RUNS)):
-            lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
-            if run < 2:
-                rows, out = links.cluster_coef[:, :, lo:hi], acc
-            else:
-                kc = int(links.bounds[2])
-                rows, out = links.leaf_coef[None, :, lo - kc : hi - kc], leaf
-            gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out, starts[run])
+        for links in parts:
+            starts = self._gather_starts(links)
+            kc = int(links.bounds[2])
+            for run in range(len(lk.RUNS)):
+                lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
+                if run < 2:
+                    rows, out = links.cluster_coef[:, :, lo:hi], acc
+                else:
+                    rows, out = links.leaf_coef[None, :, lo - kc : hi - kc], leaf
+                gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out, starts[run])
         B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal) + leaf[:, 0]
         self._B_leaf = B_leaf
         if per_leaf:
@@ -344,10 +416,11 @@ class SubsurfaceSolver:
 
     def _gather_starts(self, links):
         """Where each receiver's links begin in each run (for ``reduceat``),
-        when the links are kept (sorted by receiver within runs, see
-        ``links.arrange``); kept with them. None per run in on-the-fly mode,
-        where the links are used once (the gather bincounts)."""
-        if self.mode == "on-the-fly":
+        when the links are sorted by receiver within runs (see
+        ``links.arrange``); kept with them. None per run otherwise (on-the-fly
+        mode, where the links are used once, and the parts a local re-link
+        adds): the gather bincounts."""
+        if not links.by_receiver:
             return [None] * len(lk.RUNS)
         starts = getattr(links, "_starts", None)
         if starts is None:
@@ -384,12 +457,10 @@ def _reuse(old_keys, old_values, new_keys, out):
     return ~found
 
 
-def _budget(redo, missing, stale, budget):
-    """At most ``budget`` recomputations: links without a coefficient first,
-    then the stalest."""
-    left = max(budget - int(missing.sum()), 0)
-    cand = np.flatnonzero(redo & ~missing)
-    pick = missing.copy()
-    if cand.size and left:
-        pick[cand[np.argsort(-stale[cand])[:left]]] = True
-    return pick
+def _budget(stale, score, budget):
+    """The ``budget`` stalest (by ``score``) of the stale links (masks per part)."""
+    flat = np.concatenate([np.where(m, sc, -1.0) for m, sc in zip(stale, score, strict=True)])
+    if np.count_nonzero(flat > 0) <= budget:
+        return stale
+    cut = np.partition(flat, flat.size - budget)[flat.size - budget]
+    return [(sc >= cut) & m for sc, m in zip(score, stale, strict=True)]

@@ -3,6 +3,7 @@ import pytest
 
 from addon.solver import MODES, Material, SubsurfaceSolver, brute_force_radiosity
 from addon.solver.io_mesh import read_mesh
+from addon.solver.subsurface import _MAX_PARTS
 
 from .meshes import ball, grid, sun
 from .test_io_mesh import MODELS
@@ -88,6 +89,32 @@ def test_incremental_recomputes_only_what_moved_and_respects_a_budget():
     s.face_radiosity(E)
     # Links new to the set must be computed; of the stale ones at most 50 are.
     assert s.stats["recomputed"] <= 50 + s.stats["new_links"] < s.stats["links"]
+
+
+def test_incremental_relinks_only_stale_links_after_a_local_deformation():
+    """A bump that grows in one corner, frame after frame: only the links it
+    makes stale are re-tested (far fewer candidates than a full traversal),
+    the answer stays that of a from-scratch solve on the same tree, and the
+    parts the local re-links add are merged before they pile up."""
+    v, f = grid(16, size=60.0)
+    m = Material.preset("marble")
+    E = np.ones((len(f), 3))
+    s = SubsurfaceSolver(v, f, m, mode="incremental")
+    s.face_radiosity(E)
+    full = s.stats["tested"]
+    corner = np.hypot(v[:, 0], v[:, 1]) < 12.0
+    parts = []
+    for k in range(1, 17):
+        w = v.copy()
+        w[corner, 2] += 0.25 * k * (12.0 - np.hypot(v[corner, 0], v[corner, 1])) / 12.0
+        s.update_geometry(w)
+        B = s.face_radiosity(E)
+        assert s.stats["tested"] < 0.5 * full
+        parts.append(s.stats["parts"])
+        assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
+    # At most _MAX_PARTS + 1 parts, then merged into one (plus the new one).
+    top = parts.index(max(parts))
+    assert max(parts) == _MAX_PARTS + 1 and top < len(parts) - 1 and parts[top + 1] <= 2, parts
 
 
 def _same_tree(solver, vertices, E):
