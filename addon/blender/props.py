@@ -138,11 +138,15 @@ class WaxworkObjectSettings(bpy.types.PropertyGroup):
         name="Mode",
         description="How the solver reuses work between updates",
         items=[
-            ("RENDER", "Render", "Keep links; a new pose or light costs a gather (relinks when the shape changes)"),
-            ("INCREMENTAL", "Incremental", "Update only the links that a deformation touched"),
+            ("RENDER", "Render", "Keep links; a new light costs a gather, a new shape a full relink"),
+            (
+                "INCREMENTAL",
+                "Incremental",
+                "Keep links; a new light costs a gather, a new shape updates only the links it made stale",
+            ),
             ("ON_THE_FLY", "On the Fly", "Keep nothing; traverse the hierarchy on every update"),
         ],
-        default="RENDER",
+        default="INCREMENTAL",
         update=_request_update,
     )
     hierarchy: EnumProperty(

@@ -76,7 +76,7 @@ def test_panels_draw_settings_operators_and_figures():
     labels = [text for kind, text in drawn if kind == "label"]
     assert "Triangles: 80" in labels
     assert any(text.startswith("Links: ") for text in labels)
-    assert any(text.startswith("Solve: ") and "(render)" in text for text in labels)
+    assert any(text.startswith("Solve: ") and "(incremental)" in text for text in labels)
 
 
 def test_panel_shows_the_problem():
