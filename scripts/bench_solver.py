@@ -201,14 +201,14 @@ def main():
         )
     out()
     out(
-        "Brute force: seconds for all faces (measured on the receivers computed, scaled to all of them; blank when"
-        " cached from an earlier run); speed-up: brute force over on-the-fly."
+        "Brute force: seconds for all faces (timed on 40 receivers in this run, scaled to all faces); speed-up:"
+        " brute force over on-the-fly."
     )
     out()
     spheres = [r for r in rows if r[0].startswith("sphere")]
     if len(spheres) >= 2:
         F = np.log([r[1] for r in spheres])
-        for label, col in (("links", 2), ("on-the-fly time", 3)):
+        for label, col in (("links", 2), ("on-the-fly times", 3)):
             slope = np.polyfit(F, np.log([r[col] for r in spheres]), 1)[0]
             out(f"Scaling on the spheres: {label} grow as triangles^{slope:.2f}.")
         lpt = [r[2] / r[1] for r in spheres]
@@ -240,7 +240,9 @@ def main():
     if not args.quick:
         out("## Near field: form factor against point sampling, by object scale (spot, marble; Table 5)")
         out()
-        out("Same links; near links by the semi-analytic form factor or by one point sample at the centroid.")
+        out("Same links; near links by the semi-analytic form factor or by one point sample at the centroid")
+        out("(the paper's Table 5 compares times at equal quality; here the links are the same and the error shows")
+        out("what the near field's integration is worth as the local response gains weight).")
         out()
         out("| scale | on-the-fly ms (form factor) | RMS / max err | on-the-fly ms (point samples) | RMS / max err |")
         out("|---|---|---|---|---|")
