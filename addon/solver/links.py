@@ -171,11 +171,11 @@ def arrange(n_leaves, far, cubature, near, by_receiver):
 def concatenate(parts):
     """One unsorted link set of the live links of ``parts`` (a list of
     ``Links``), coefficients included."""
-    kinds = [np.flatnonzero(~p.dead & (p.kind == run)) for p in parts for run in range(len(RUNS))]
+    kinds = [p.kind for p in parts]
     recv, emit, cluster, leaf, sizes = [], [], [], [], np.zeros(len(RUNS), dtype=np.int64)
     for run in range(len(RUNS)):
-        for i, p in enumerate(parts):
-            idx = kinds[i * len(RUNS) + run]
+        for p, kind in zip(parts, kinds, strict=True):
+            idx = np.flatnonzero(~p.dead & (kind == run))
             recv.append(p.recv[idx])
             emit.append(p.emit[idx])
             sizes[run] += idx.size

@@ -46,11 +46,12 @@ class SubsurfaceSolver:
         One accuracy knob: the oracle's thresholds and the near-field form
         factor's tolerance follow from it (``links.Oracle.from_tolerance``).
     mode : {"render", "incremental", "on-the-fly"}
-        render: links and coefficients kept, a new irradiance costs a gather;
-        incremental: after a change the links are re-chosen and only the
-        coefficients of links whose nodes moved are recomputed (at most
-        ``update_budget`` of them per update, if set); on-the-fly: nothing
-        kept, a full traversal per solve.
+        render: links and coefficients kept, a new irradiance costs a gather,
+        a new shape a full relink; incremental: links kept, and after a
+        deformation only the links it made stale are re-tested and
+        recomputed (all links re-chosen when more than half are stale; at
+        most ``update_budget`` per update, if set); on-the-fly: nothing kept,
+        a full traversal per solve.
     hierarchy : {"auto", "clusters", "subdivision"}
         clusters: a face-cluster tree over the input faces; subdivision:
         ``levels`` butterfly 4-to-1 splits below the input faces, which become
