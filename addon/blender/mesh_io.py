@@ -62,6 +62,60 @@ def read_triangles(mesh):
     return buf.reshape(-1, 3).astype(np.int64)
 
 
+# Modifiers that move vertices and keep the topology.
+DEFORM_ONLY = frozenset(
+    {
+        "ARMATURE",
+        "CAST",
+        "CORRECTIVE_SMOOTH",
+        "CURVE",
+        "DISPLACE",
+        "HOOK",
+        "LAPLACIANDEFORM",
+        "LAPLACIANSMOOTH",
+        "LATTICE",
+        "MESH_DEFORM",
+        "SHRINKWRAP",
+        "SIMPLE_DEFORM",
+        "SMOOTH",
+        "SURFACE_DEFORM",
+        "WARP",
+        "WAVE",
+    }
+)
+
+
+def cage_groups(ob, mesh, render):
+    """The cage polygon (F,) of each loop triangle of the evaluated ``mesh``
+    when it is one Subdivision Surface modifier's result over ``ob``'s own
+    mesh (deform-only modifiers aside), else None.
+
+    Blender's subdivision emits each cage polygon's faces together, in cage
+    order: an n-gon gives n quads at level 1 and 4 times as many per further
+    level. The counts are checked against the evaluated mesh, so GPU
+    subdivision (whose CPU mesh is the cage) and any other stack give None.
+    """
+    levels = None
+    for mod in ob.modifiers:
+        if not (mod.show_render if render else mod.show_viewport) or _is_transfer(mod):
+            continue
+        if mod.type == "SUBSURF" and levels is None:
+            levels = mod.render_levels if render else mod.levels
+        elif mod.type not in DEFORM_ONLY:
+            return None
+    if not levels:
+        return None
+    cage = ob.data
+    sides = np.empty(len(cage.polygons), dtype=np.int64)
+    cage.polygons.foreach_get("loop_total", sides)
+    per_polygon = sides * 4 ** (levels - 1)
+    if int(per_polygon.sum()) != len(mesh.polygons):
+        return None
+    polygon = np.empty(len(mesh.loop_triangles), dtype=np.int32)
+    mesh.loop_triangles.foreach_get("polygon_index", polygon)
+    return np.repeat(np.arange(len(sides)), per_polygon)[polygon]
+
+
 def counts(mesh):
     """(vertices, faces, corners) of ``mesh``."""
     return (len(mesh.vertices), len(mesh.polygons), len(mesh.loops))

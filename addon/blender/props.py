@@ -153,7 +153,12 @@ class WaxworkObjectSettings(bpy.types.PropertyGroup):
         name="Hierarchy",
         description="Hierarchy of elements the solver links",
         items=[
-            ("AUTO", "Automatic", "Let the solver choose (face clusters over the mesh that is rendered)"),
+            (
+                "AUTO",
+                "Automatic",
+                "Face clusters over the mesh that is rendered, grown within each cage face first when that mesh "
+                "comes from a Subdivision Surface modifier",
+            ),
             ("CLUSTERS", "Clusters", "A tree of face clusters over the mesh that is rendered"),
             (
                 "SUBDIVISION",

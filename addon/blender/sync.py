@@ -223,6 +223,10 @@ def _update(scene, ob, ob_eval, state, shared):
     t1 = time.perf_counter()
     solver = state.solver
     if rebuild:
+        # Automatic: a subdivided mesh's faces are clustered by cage polygon first.
+        groups = None
+        if settings.hierarchy == "AUTO":
+            groups = mesh_io.cage_groups(ob, mesh, shared.depsgraph.mode == "RENDER")
         solver = SubsurfaceSolver(
             solver_vertices,
             faces,
@@ -231,6 +235,7 @@ def _update(scene, ob, ob_eval, state, shared):
             tolerance=settings.tolerance,
             mode=props.MODES[settings.mode],
             hierarchy=props.HIERARCHIES[settings.hierarchy],
+            face_groups=groups,
         )
     else:
         if regeometry:

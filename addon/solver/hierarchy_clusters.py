@@ -9,6 +9,11 @@ cluster. Pieces with no shared edges are joined through their neighbours in
 Morton (Z-curve) order, so disconnected meshes and triangle soups get one root.
 Like the paper, the measure only asks for compactness: curvature is the
 linking oracle's business, at run time.
+
+With ``groups`` (a label per face, such as the cage polygon a subdivided face
+came from), faces merge only within their group until no group can merge
+further, and the groups' clusters then merge freely: each group roots a
+subtree, as each coarse face does in a subdivision hierarchy.
 """
 
 import numpy as np
@@ -64,8 +69,9 @@ def _best(u, v, cost, n, allowed):
     return best
 
 
-def build_cluster_tree(vertices, faces):
-    """Face-cluster tree over ``faces`` (F, 3) of ``vertices`` (V, 3).
+def build_cluster_tree(vertices, faces, groups=None):
+    """Face-cluster tree over ``faces`` (F, 3) of ``vertices`` (V, 3), merging
+    within ``groups`` (F,) int first if given.
 
     Returns
     -------
@@ -81,6 +87,9 @@ def build_cluster_tree(vertices, faces):
     active = np.arange(F)  # cluster ids alive at this level
     pairs = dual_edges(faces)
     n_total = F
+    label = None if groups is None else np.asarray(groups, dtype=np.int64).copy()
+    if label is not None and label.shape != (F,):
+        raise ValueError(f"groups must have one label per face, shape ({F},), got {label.shape}")
     while active.size > 1:
         # Local ids 0..k-1 for the active clusters.
         k = active.size
@@ -88,8 +97,14 @@ def build_cluster_tree(vertices, faces):
         local = np.full(n_total, -1, dtype=np.int64)
         local[active] = np.arange(k)
         p = local[pairs] if pairs.size else np.zeros((0, 2), dtype=np.int64)
+        if label is not None:
+            within = label[active][p[:, 0]] == label[active][p[:, 1]]
+            if not within.any():
+                label = None  # every group is one cluster (or cannot merge): merge freely
+                continue
+            p = p[within]
         degree = np.bincount(p.ravel(), minlength=k)
-        if np.any(degree == 0):
+        if label is None and np.any(degree == 0):
             # Isolated pieces: connect them to their Morton-order neighbours.
             order = np.argsort(_morton(c), kind="stable")
             lonely = degree[order] == 0
@@ -137,6 +152,10 @@ def build_cluster_tree(vertices, faces):
         )
         g_r = np.zeros(n_groups)
         np.maximum.at(g_r, group[merged], np.linalg.norm(c[merged] - g_c[group[merged]], axis=1) + r[merged])
+        if label is not None:
+            g_label = np.zeros(n_groups, dtype=np.int64)
+            g_label[group[merged]] = label[members]
+            label = np.concatenate([label, g_label])
         area = np.concatenate([area, g_area])
         centroid = np.concatenate([centroid, g_c])
         radius = np.concatenate([radius, g_r])

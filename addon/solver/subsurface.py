@@ -63,12 +63,18 @@ class SubsurfaceSolver:
         Subdivision levels (default: enough to bring the triangles down to
         the diffusion length ``1 / sigma_tr``, within 200,000 leaves:
         ``hierarchy_subdivision.levels_for``).
+    face_groups : (F,) int, optional
+        With clusters: a label per face, such as the cage polygon each face
+        of a subdivided mesh came from; faces are clustered within their
+        group first, so each group roots a subtree.
 
     Attributes
     ----------
     stats : dict
         Figures from the last solve: faces, leaves, nodes, links (far, near),
         candidates tested, recomputed coefficients, seconds per phase.
+    face_groups : bool
+        Whether the cluster tree was built within ``face_groups``.
     update_budget : int or None
         Incremental mode: most coefficients recomputed per update.
     near_field : {"form factor", "point"}
@@ -87,6 +93,7 @@ class SubsurfaceSolver:
         mode="render",
         hierarchy="auto",
         levels=None,
+        face_groups=None,
     ):
         if not isinstance(material, Material):
             raise TypeError(f"material must be a Material, got {type(material).__name__}")
@@ -118,13 +125,16 @@ class SubsurfaceSolver:
         elif int(levels) < 0:
             raise ValueError(f"levels must be a non-negative number of subdivisions, got {levels}")
         self.levels = int(levels)
+        if face_groups is not None and hierarchy == "subdivision":
+            raise ValueError("face_groups shape the cluster hierarchy; the subdivision hierarchy has its own")
         self.hierarchy = "subdivision" if hierarchy == "subdivision" else "clusters"
         if self.hierarchy == "subdivision":
             self.tree, self.subdivision = build_subdivision_tree(vmm, self.faces, self.levels)
             self._leaf_faces = self.subdivision.fine_faces
         else:
-            self.tree, self.subdivision = build_cluster_tree(vmm, self.faces), None
+            self.tree, self.subdivision = build_cluster_tree(vmm, self.faces, face_groups), None
             self._leaf_faces = self.faces
+        self.face_groups = face_groups is not None
         # Leaf slot (tree order) of each leaf triangle, and of each input face's read-out.
         self._slot = np.empty_like(self.tree.order)
         self._slot[self.tree.order] = np.arange(self.tree.n_leaves)
@@ -358,6 +368,7 @@ class SubsurfaceSolver:
             "mode": self.mode,
             "hierarchy": self.hierarchy,
             "levels": self.levels,
+            "face_groups": self.face_groups,
         }
         t0 = time.perf_counter()
         parts = self._links

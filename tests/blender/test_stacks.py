@@ -32,6 +32,36 @@ def test_subdivision_is_solved_at_the_rendered_resolution():
     assert state.B[:, 0].max() > 10 * state.B[:, 0].min() + 1e-6
 
 
+def test_subdivision_structure_groups_the_solver_hierarchy():
+    """Automatic hierarchy on a subdivided cube: every loop triangle gets the
+    cage face it came from (its normal is that face's, on a cube's flat
+    sides), and the solver's tree is built within those groups; a stack that
+    is not a plain subdivision gets plain clusters."""
+    from addon.blender import mesh_io
+
+    bpy.ops.mesh.primitive_cube_add(size=0.1)
+    ob = bpy.context.object
+    bpy.ops.object.select_all(action="DESELECT")
+    mod = ob.modifiers.new("Subdivision", "SUBSURF")
+    mod.levels, mod.subdivision_type = 2, "SIMPLE"
+    scenes.light("POINT", (0.0, -0.1, 0.3), 20.0, name="Key")
+    scenes.make_translucent(ob)
+    depsgraph = scenes.update()
+    mesh = ob.evaluated_get(depsgraph).data
+    groups = mesh_io.cage_groups(ob, mesh, render=False)
+    assert groups is not None and groups.shape == (len(mesh.loop_triangles),)
+    assert np.array_equal(np.bincount(groups), np.full(6, 32))  # 16 quads, 32 triangles per side
+    tri_normals = np.empty(3 * len(mesh.loop_triangles), dtype=np.float32)
+    mesh.loop_triangles.foreach_get("normal", tri_normals)
+    cage_normals = np.array([p.normal for p in ob.data.polygons])
+    assert np.all(np.einsum("fc,fc->f", tri_normals.reshape(-1, 3), cage_normals[groups]) > 0.99)
+    assert RUNTIME.find(ob.session_uid).stats["face_groups"]
+    ob.modifiers.new("Bevel", "BEVEL")
+    depsgraph = scenes.update()
+    assert mesh_io.cage_groups(ob, ob.evaluated_get(depsgraph).data, render=False) is None
+    assert not RUNTIME.find(ob.session_uid).stats["face_groups"]
+
+
 def test_transfer_stays_last_and_follows_topology_changes():
     ob = _lit_sphere()
     scenes.make_translucent(ob)

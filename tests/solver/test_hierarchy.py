@@ -46,6 +46,31 @@ def test_cluster_tree_is_a_tree_over_every_face(mesh):
     _check_tree(tree, len(f))
 
 
+def test_face_groups_each_root_a_subtree():
+    """Faces labelled by the coarse cell they lie in (as a subdivided mesh's
+    faces by cage polygon, here in scrambled order, one group in two pieces)
+    are clustered within their group first: every connected group is the
+    leaf set of one node."""
+    v, f = grid(12)
+    centroid = v[f].mean(axis=1)
+    cell = np.floor(centroid[:, :2] / (50.0 / 3)).astype(int)
+    cells = cell[:, 0] * 3 + cell[:, 1]
+    groups = np.where(cells == 8, 0, cells)  # two opposite corners share a label
+    perm = np.random.default_rng(1).permutation(len(f))
+    f, groups, cells = f[perm], groups[perm], cells[perm]
+    tree = build_cluster_tree(v, f, groups)
+    _check_tree(tree, len(f))
+    # Every connected group (each corner piece of label 0 on its own) is one node's leaves.
+    leaf_cell = cells[tree.order]
+    for c in range(9):
+        members = np.flatnonzero(leaf_cell == c)
+        lo, hi = members.min(), members.max() + 1
+        assert hi - lo == members.size  # contiguous in tree order
+        assert np.any((tree.leaf_lo == lo) & (tree.leaf_hi == hi))
+    with pytest.raises(ValueError, match="one label per face"):
+        build_cluster_tree(v, f, groups[:-1])
+
+
 def test_dual_edges_join_faces_sharing_an_edge():
     _, f = grid(2)
     pairs = dual_edges(f)
