@@ -59,15 +59,19 @@ class Oracle:
 
     @classmethod
     def from_tolerance(cls, tolerance):
-        # The estimates are bounds: on the benchmark meshes accepted links err
-        # 5 to 50 times less than estimated, and their errors partly cancel in
-        # B; 0.2 keeps B's error a few times under the tolerance there
-        # (docs/benchmarks.md).
+        # The estimates are bounds, and the two sides err differently. An
+        # emitter's error (centroid plus second moment) has no fixed sign and
+        # is far below its bound q^3/6 (compact clusters have small third
+        # moments): its scale barely moves B's error. A cluster receiver's
+        # linear push-down of a convex kernel always errs low, so its errors
+        # add up over the receiver's links. Measured on spot, woody and the
+        # 8K sphere (docs/design.md): from (0.2, 0.2) to (0.0125, 0.25) the
+        # links fell by 8 to 12% and the worst error halved.
         return cls(
             relative=tolerance,
             absolute=0.02 * tolerance,
-            emitter_scale=0.2,
-            receiver_scale=0.2,
+            emitter_scale=0.0125,
+            receiver_scale=0.25,
             form_factor_tolerance=min(1e-3, 0.01 * tolerance),
         )
 
