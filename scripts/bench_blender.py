@@ -66,7 +66,7 @@ class StubSolver:
     """Stands in for ``SubsurfaceSolver`` with the same interface and almost
     no work, to time the glue alone."""
 
-    def __init__(self, vertices, faces, material, mm_per_unit=1.0, tolerance=0.02, mode="render", hierarchy="auto"):
+    def __init__(self, vertices, faces, material, mm_per_unit=1.0, mode="render", **settings):
         self.n, self.mode, self.stats = len(vertices), mode, {}
 
     def update_geometry(self, vertices):

@@ -225,7 +225,7 @@ def refine(tree, geom, material, oracle, start=None):
     tested = 0
     while r_cand.size:
         tested += r_cand.size
-        bad_e, bad_r, cubature = _badness_blocks(geom, is_leaf, r_cand, e_cand, material, oracle)
+        bad_e, bad_r, cubature = link_badness(geom, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
         leaf_r, leaf_e = is_leaf[r_cand], is_leaf[e_cand]
         both = ~ok & leaf_r & leaf_e
@@ -246,14 +246,14 @@ def refine(tree, geom, material, oracle, start=None):
     return np.concatenate(far), np.concatenate(cub), np.concatenate(near), tested
 
 
-def _badness_blocks(geom, is_leaf, r, e, material, oracle):
-    """``link_badness`` in blocks small enough for the temporaries to stay in
-    cache."""
+def link_badness(geom, is_leaf, r, e, material, oracle):
+    """``_link_badness`` in blocks small enough for the temporaries to stay
+    in cache."""
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k), np.empty(k), np.empty(k, dtype=bool)
 
     def block(lo, hi):
-        bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = link_badness(geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle)
+        bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = _link_badness(geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle)
 
     _for_blocks(block, k, _BLOCK)
     return bad_e, bad_r, cubature
@@ -272,7 +272,7 @@ def _open(tree, nchild, r, e, side):
 
 
 def _solid_angle_badness(geom, is_leaf, r, e, oracle):
-    """``link_badness`` for a ``SolidAngleOracle``: solid angles ``A / d^2``
+    """``_link_badness`` for a ``SolidAngleOracle``: solid angles ``A / d^2``
     of the emitter from the receiver's centroid and from its near and far
     side."""
     d = np.linalg.norm(geom.centroid[e] - geom.centroid[r], axis=1)
@@ -292,7 +292,7 @@ def _solid_angle_badness(geom, is_leaf, r, e, oracle):
     return bad_e, bad_r, np.zeros(r.shape[0], dtype=bool)
 
 
-def link_badness(geom, is_leaf, r, e, material, oracle):
+def _link_badness(geom, is_leaf, r, e, material, oracle):
     """How far a far link (r, e) would be over the oracle's budget, on the
     emitter side and the receiver side (k,) each (at most 1 is acceptable,
     ``inf`` where the nodes overlap), and whether a leaf emitter needs the

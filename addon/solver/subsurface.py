@@ -296,25 +296,25 @@ class SubsurfaceSolver:
         more than needed) until the next full re-link."""
         t0 = time.perf_counter()
         is_leaf = self.tree.is_leaf
-        restart, switch, tested = [], [], 0
+        restart, switch, switch_cubature, tested = [], [], [], 0
         for p, redo in zip(parts, stale, strict=True):
             idx = np.flatnonzero(redo & (p.kind < 4))  # near links stay near
             r, e = p.recv[idx], p.emit[idx]
             tested += idx.size
-            bad_e, bad_r, cubature = lk._badness_blocks(self.geom, is_leaf, r, e, self.material, self.oracle)
+            bad_e, bad_r, cubature = lk.link_badness(self.geom, is_leaf, r, e, self.material, self.oracle)
             ok = (bad_e <= 1.0) & (bad_r <= 1.0)
             same = ok & (cubature == (p.kind[idx] % 2 == 1))
             restart.append(np.stack([r[~ok], e[~ok]], axis=1))
             switch.append(np.stack([r[ok & ~same], e[ok & ~same]], axis=1))
-            switch.append(cubature[ok & ~same])
+            switch_cubature.append(cubature[ok & ~same])
             p.kill(idx[~same])
             redo[idx[~same]] = False
         start = np.concatenate(restart)
         far, cubature, near, more = lk.refine(
             self.tree, self.geom, self.material, self.oracle, start=(start[:, 0], start[:, 1])
         )
-        far = np.concatenate([far, *switch[0::2]])
-        cubature = np.concatenate([cubature, *switch[1::2]])
+        far = np.concatenate([far, *switch])
+        cubature = np.concatenate([cubature, *switch_cubature])
         new = lk.arrange(self.tree.n_leaves, far, cubature, near, by_receiver=False)
         t_refine = time.perf_counter() - t0
         seconds = [0.0, 0.0]
