@@ -368,7 +368,8 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
 
     An emitter is its centroid with a second-order correction from its second
     moment M, or, if ``cubature`` (bool, for all k links), its triangle's
-    7-point rule. For pole
+    7-point rule; a cluster receiver's value takes the same correction from
+    its own second moment (the mean over its leaves). For pole
     ``p = x + c N`` of the receiver, emitter point y with weight A, ``f`` the
     pole kernel at ``s = |y - p|`` and ``w = (y - p)/s``:
 
@@ -406,6 +407,7 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
             M,
             material,
             out[:, :, lo:hi],
+            np.take(geom.second_moment, rr, axis=0) if gradients else None,
         )
 
     # Blocks small enough for the temporaries to stay in cache (3x faster).
@@ -413,12 +415,14 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
     return out
 
 
-def _sampled(x, N, y, A, n_e, M, material, coef):
+def _sampled(x, N, y, A, n_e, M, material, coef, M_r=None):
     """Far-link coefficients into ``coef`` (7, 3, k), or (1, 3, k) for values
     only, from emitter sample points y (k, q, 3) of weights A (k, q) on a
     plane of normal n_e (k, 3) (and, for single points, second moments
-    M (k, 6)). The pole clearance from the emitter's plane is that
-    of ``form_factor`` (``dipole.POLE_CLEARANCE``).
+    M (k, 6)); with the receivers' second moments ``M_r`` (k, 6), the value
+    is their leaves' mean to second order rather than the centroid's. The
+    pole clearance from the emitter's plane is that of ``form_factor``
+    (``dipole.POLE_CLEARANCE``).
 
     With ``D = y - x``, pole p at ``x + c_p N`` sees ``y`` at
     ``s^2 = |D|^2 - 2 c_p D.N + c_p^2``, so the per-point products are shared
@@ -441,6 +445,16 @@ def _sampled(x, N, y, A, n_e, M, material, coef):
         DMN = np.sum(Dk * MN, axis=0)[:, None]
         NMN = np.sum(Nk * MN, axis=0)[:, None]
         trM = (M[:, 0] + M[:, 1] + M[:, 2])[:, None]
+    if M_r is not None:
+        # The receiver's second moment: its leaves' mean of the kernel's
+        # second-order term, which the linear push-down misses (and which,
+        # the kernel being convex, would make every cluster receiver err low).
+        MrD = _sym_mul(M_r, D)
+        MrN = _sym_mul(M_r, N.T)
+        DrD = np.sum(D * MrD, axis=0)
+        DrN = np.sum(D * MrN[:, :, None], axis=0)
+        NrN = np.sum(N.T * MrN, axis=0)[:, None]
+        trMr = (M_r[:, 0] + M_r[:, 1] + M_r[:, 2])[:, None]
     gradients = coef.shape[0] == 7
     scale = material.alpha_prime / (4.0 * np.pi)
     for ch in range(3):
@@ -461,10 +475,14 @@ def _sampled(x, N, y, A, n_e, M, material, coef):
             f0 = ex * (1.0 + ss) * inv3
             f1 = -ex * (3.0 + ss * (3.0 + ss)) * inv3 * inv
             v = f0
-            if M is not None:
+            if M is not None or M_r is not None:
                 f2 = ex * (12.0 + ss * (12.0 + ss * (5.0 + ss))) * inv3 * inv * inv
+            if M is not None:
                 wMw = (DMD - 2.0 * c * DMN + c * c * NMN) / s2
-                v = f0 + 0.5 * (f2 * wMw + f1 * inv * (trM - wMw))
+                v = v + 0.5 * (f2 * wMw + f1 * inv * (trM - wMw))
+            if M_r is not None:
+                wMw = (DrD - 2.0 * c * DrN + c * c * NrN) / s2
+                v = v + 0.5 * (f2 * wMw + f1 * inv * (trMr - wMw))
             value += np.sum(A * v, axis=1)
             if not gradients:
                 continue
@@ -485,12 +503,13 @@ def _sampled(x, N, y, A, n_e, M, material, coef):
 
 def _sym_mul(M, v):
     """Symmetric 3x3 matrices M (k, 6) (xx, yy, zz, xy, xz, yz) times vectors
-    v (3, k) -> (3, k)."""
+    v (3, k, ...) -> (3, k, ...)."""
+    m = M.reshape(M.shape + (1,) * (v.ndim - 2)).swapaxes(0, 1) if v.ndim > 2 else M.T
     return np.stack(
         [
-            M[:, 0] * v[0] + M[:, 3] * v[1] + M[:, 4] * v[2],
-            M[:, 3] * v[0] + M[:, 1] * v[1] + M[:, 5] * v[2],
-            M[:, 4] * v[0] + M[:, 5] * v[1] + M[:, 2] * v[2],
+            m[0] * v[0] + m[3] * v[1] + m[4] * v[2],
+            m[3] * v[0] + m[1] * v[1] + m[5] * v[2],
+            m[4] * v[0] + m[5] * v[1] + m[2] * v[2],
         ]
     )
 
