@@ -399,8 +399,11 @@ class SubsurfaceSolver:
     def _evaluate(self, parts, E, per_leaf=False):
         E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
         n, L = self.tree.n_nodes, self.tree.n_leaves
-        # In the coefficients' precision: a mixed product is twice as slow.
-        E_channels = np.ascontiguousarray(pull_up(self.tree, self.geom, E_leaf).T, dtype=lk.COEF_DTYPE)
+        # In the coefficients' precision (a mixed product is twice as slow),
+        # scaled to at most 1 so that no irradiance overflows or underflows it.
+        E_node = pull_up(self.tree, self.geom, E_leaf)
+        peak = float(E_node.max(initial=0.0)) or 1.0
+        E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
         # Cluster receivers take all 7 coefficients; leaves the value only.
         acc = np.zeros((n, 7, 3))
         leaf = np.zeros((L, 1, 3))
@@ -414,7 +417,7 @@ class SubsurfaceSolver:
                 else:
                     rows, out = links.leaf_coef[None, :, lo - kc : hi - kc], leaf
                 gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out, starts[run])
-        B_leaf = push_down(self.tree, self.geom, acc, self._leaf_normal) + leaf[:, 0]
+        B_leaf = peak * (push_down(self.tree, self.geom, acc, self._leaf_normal) + leaf[:, 0])
         self._B_leaf = B_leaf
         if per_leaf:
             return np.maximum(B_leaf[self._slot], 0.0)

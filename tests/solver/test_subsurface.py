@@ -137,6 +137,17 @@ def test_light_changes_in_render_mode_cost_a_gather_only():
     np.testing.assert_allclose(B2, 2.0 * s.face_radiosity(np.ones((len(f), 3))), rtol=1e-12)
 
 
+def test_radiosity_is_linear_in_irradiance_of_any_magnitude():
+    """Coefficients are kept in single precision; irradiance from 1e-40 to
+    1e40 (outside float32's range) still gives B scaled exactly."""
+    v, f = ball(2)
+    s = SubsurfaceSolver(v, f, Material.preset("marble"))
+    E = sun(v, f)
+    B = s.face_radiosity(E)
+    for scale in (1e-40, 1e40):
+        np.testing.assert_allclose(s.face_radiosity(scale * E) / scale, B, rtol=1e-12)
+
+
 def test_material_change_updates_every_coefficient():
     v, f = ball(3)
     E = np.ones((len(f), 3))
