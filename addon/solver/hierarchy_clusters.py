@@ -87,9 +87,12 @@ def build_cluster_tree(vertices, faces, groups=None):
     active = np.arange(F)  # cluster ids alive at this level
     pairs = dual_edges(faces)
     n_total = F
-    label = None if groups is None else np.asarray(groups, dtype=np.int64).copy()
-    if label is not None and label.shape != (F,):
-        raise ValueError(f"groups must have one label per face, shape ({F},), got {label.shape}")
+    label = None
+    if groups is not None:
+        groups = np.asarray(groups)
+        if groups.shape != (F,) or groups.dtype.kind not in "iu":
+            raise ValueError(f"groups must be one integer label per face, ({F},), got {groups.dtype} {groups.shape}")
+        label = groups.astype(np.int64)
     while active.size > 1:
         # Local ids 0..k-1 for the active clusters.
         k = active.size

@@ -67,8 +67,9 @@ def test_face_groups_each_root_a_subtree():
         lo, hi = members.min(), members.max() + 1
         assert hi - lo == members.size  # contiguous in tree order
         assert np.any((tree.leaf_lo == lo) & (tree.leaf_hi == hi))
-    with pytest.raises(ValueError, match="one label per face"):
-        build_cluster_tree(v, f, groups[:-1])
+    for bad in (groups[:-1], groups + 0.5):
+        with pytest.raises(ValueError, match="one integer label per face"):
+            build_cluster_tree(v, f, bad)
 
 
 def test_dual_edges_join_faces_sharing_an_edge():
