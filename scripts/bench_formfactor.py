@@ -19,6 +19,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchdocs import write_section  # noqa: E402
+
 from addon.solver import PRESETS, Material, form_factor, form_factor_reference  # noqa: E402
 from addon.solver.form_factor import (  # noqa: E402
     DEFAULT_TOLERANCE,
@@ -174,15 +176,7 @@ def write_docs(lines, curves):
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(img / "formfactor_error.png", dpi=120)
-    section = "\n".join([MARK_BEGIN, *lines, "", "![error distribution](img/formfactor_error.png)", MARK_END])
-    doc = ROOT / "docs" / "benchmarks.md"
-    text = doc.read_text() if doc.exists() else "# Benchmarks\n"
-    if MARK_BEGIN in text:
-        head, rest = text.split(MARK_BEGIN, 1)
-        text = head + section + rest.split(MARK_END, 1)[1]
-    else:
-        text = text.rstrip() + "\n\n" + section + "\n"
-    doc.write_text(text)
+    write_section(MARK_BEGIN, MARK_END, [*lines, "", "![error distribution](img/formfactor_error.png)"])
 
 
 if __name__ == "__main__":

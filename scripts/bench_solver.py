@@ -22,6 +22,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchdocs import write_section  # noqa: E402
+
 from addon.solver import Material, SubsurfaceSolver, brute_force_radiosity  # noqa: E402
 from addon.solver.io_mesh import read_mesh, sphere  # noqa: E402
 from addon.solver.mesh import face_geometry  # noqa: E402
@@ -299,15 +301,7 @@ def write_docs(lines, rows, sweep):
     ax[1].set_title("Time against error")
     fig.tight_layout()
     fig.savefig(img / "solver.png", dpi=110)
-    section = "\n".join([MARK_BEGIN, *lines, "![solver](img/solver.png)", MARK_END])
-    doc = ROOT / "docs" / "benchmarks.md"
-    text = doc.read_text()
-    if MARK_BEGIN in text:
-        head, rest = text.split(MARK_BEGIN, 1)
-        text = head + section + rest.split(MARK_END, 1)[1]
-    else:
-        text = text.rstrip() + "\n\n" + section + "\n"
-    doc.write_text(text)
+    write_section(MARK_BEGIN, MARK_END, [*lines, "![solver](img/solver.png)"])
 
 
 if __name__ == "__main__":

@@ -6,7 +6,6 @@ node covers the contiguous range ``[leaf_lo, leaf_hi)`` of leaves, so sums over
 a node's leaves are differences of prefix sums.
 """
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,12 +51,6 @@ class Tree:
     @property
     def is_leaf(self):
         return self.child_ptr[1:] == self.child_ptr[:-1]
-
-    def by_depth(self):
-        """Node indices grouped by depth, root first (a list of arrays)."""
-        idx = np.argsort(self.depth, kind="stable")
-        bounds = np.searchsorted(self.depth[idx], np.arange(self.depth.max() + 2))
-        return [idx[a:b] for a, b in itertools.pairwise(bounds)]
 
 
 def tree_from_parents(parent_of, n_leaves):

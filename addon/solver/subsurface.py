@@ -298,12 +298,13 @@ class SubsurfaceSolver:
         is_leaf = self.tree.is_leaf
         restart, switch, switch_cubature, tested = [], [], [], 0
         for p, redo in zip(parts, stale, strict=True):
-            idx = np.flatnonzero(redo & (p.kind < 4))  # near links stay near
+            kind = p.kind
+            idx = np.flatnonzero(redo & (kind < 4))  # near links stay near
             r, e = p.recv[idx], p.emit[idx]
             tested += idx.size
             bad_e, bad_r, cubature = lk.link_badness(self.geom, is_leaf, r, e, self.material, self.oracle)
             ok = (bad_e <= 1.0) & (bad_r <= 1.0)
-            same = ok & (cubature == (p.kind[idx] % 2 == 1))
+            same = ok & (cubature == (kind[idx] % 2 == 1))
             restart.append(np.stack([r[~ok], e[~ok]], axis=1))
             switch.append(np.stack([r[ok & ~same], e[ok & ~same]], axis=1))
             switch_cubature.append(cubature[ok & ~same])
