@@ -57,13 +57,15 @@ def _merged_radius(area, centroid, radius, u, v):
     return r
 
 
-def _best(u, v, cost, n, allowed):
-    """Each allowed node's neighbour of least cost (-1 if none), over directed pairs (u, v)."""
+def _best(u, v, cost, tie, n, allowed):
+    """Each allowed node's neighbour of least cost (-1 if none), over directed
+    pairs (u, v); ``tie`` (the undirected pair's index) orders equal costs the
+    same way from both ends, so the cheapest pair left is always mutual."""
     keep = allowed[u] & allowed[v]
-    u, v, cost = u[keep], v[keep], cost[keep]
+    u, v, cost, tie = u[keep], v[keep], cost[keep], tie[keep]
     best = np.full(n, -1, dtype=np.int64)
     if u.size:
-        idx = np.lexsort((cost, u))
+        idx = np.lexsort((tie, cost, u))
         first = np.unique(u[idx], return_index=True)[1]
         best[u[idx][first]] = v[idx][first]
     return best
@@ -116,20 +118,28 @@ def build_cluster_tree(vertices, faces, groups=None):
             p = np.unique(np.sort(np.concatenate([p, extra]), axis=1), axis=0)
         u = np.concatenate([p[:, 0], p[:, 1]])
         v = np.concatenate([p[:, 1], p[:, 0]])
-        cost = _merged_radius(a, c, r, u, v)
+        # One cost per undirected pair, so both ends see the same number.
+        cost = np.tile(_merged_radius(a, c, r, p[:, 0], p[:, 1]), 2)
+        tie = np.tile(np.arange(p.shape[0]), 2)
         group = np.full(k, -1, dtype=np.int64)
         n_groups = 0
-        for _ in range(2):
+        # Mutual best pairs among the free clusters, round after round, until
+        # no two free clusters are neighbours (a maximal matching): with one
+        # or two rounds only, the matching stalls on meshes whose clusters
+        # differ in size, and the rest would fall into one flat root.
+        while True:
             free = group < 0
-            best = _best(u, v, cost, k, free)
+            best = _best(u, v, cost, tie, k, free)
             ok = best >= 0
             mutual = np.flatnonzero(ok & (best[np.maximum(best, 0)] == np.arange(k)) & (np.arange(k) < best))
+            if mutual.size == 0:
+                break
             group[mutual] = n_groups + np.arange(mutual.size)
             group[best[mutual]] = group[mutual]
             n_groups += mutual.size
         # Leftovers join the group of their best neighbour, if it has one.
         free = group < 0
-        best = _best(u, v, cost, k, np.ones(k, dtype=bool))
+        best = _best(u, v, cost, tie, k, np.ones(k, dtype=bool))
         join = free & (best >= 0) & (group[np.maximum(best, 0)] >= 0)
         group[join] = group[best[join]]
         if n_groups == 0:

@@ -317,9 +317,11 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
     wN = np.einsum("kc,kc->k", w, np.take(geom.normal, r, axis=0))
     ww = np.einsum("kc,kc->k", w, w)
     radius_r, r_e = np.take(geom.radius, r), np.take(geom.radius, e)
-    reach = radius_r + r_e
+    leaf_r = np.take(is_leaf, r)
+    # A leaf receiver is one point (its centroid): only the emitter's extent counts.
+    reach = np.where(leaf_r, 0.0, radius_r) + r_e
     spread = float(material.z_v.max()) * np.sqrt(np.maximum(2.0 * (1.0 - np.take(geom.flatness, r)), 0.0))
-    r_r = np.where(np.take(is_leaf, r), 0.0, np.maximum(radius_r, spread))
+    r_r = np.where(leaf_r, 0.0, np.maximum(radius_r, spread))
     leaf_e = np.take(is_leaf, e)
     area = np.take(geom.area, e)
     k = r.shape[0]
@@ -338,7 +340,9 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
         kappa = 3.0 / sep + sigma
         # A leaf takes the centroid (with its exact second moment) where that
         # is good enough, else the 7-point rule.
-        err_point = (r_e * kappa) ** 3 / 6.0
+        # The scale is measured for the moments' estimate; the 7-point
+        # rule's bound is a measured one already.
+        err_point = oracle.emitter_scale * (r_e * kappa) ** 3 / 6.0
         err_cubature = 0.1 * (r_e / sep) ** 6 + (sigma * r_e) ** 6 / 720.0
         err_e = np.where(leaf_e, np.minimum(err_point, err_cubature), err_point)
         err_r = (r_r * kappa) ** 2 / 2.0
@@ -350,12 +354,12 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
         )
         # Budget per channel: relative to the link, or absolute against R_d total.
         budget = np.maximum(oracle.relative, oracle.absolute * R_total[c] / np.maximum(transport, 1e-300))
-        bad_e = np.maximum(bad_e, oracle.emitter_scale * err_e / budget)
+        bad_e = np.maximum(bad_e, err_e / budget)
         # Whatever the budget, the receiver may span at most q = 5 of the
         # kernel's length: beyond that the linear push-down of e^{-q} is
         # meaningless (and can go negative).
         bad_r = np.maximum(bad_r, np.maximum(oracle.receiver_scale * err_r / budget, 0.2 * r_r * kappa))
-        cubature |= leaf_e & (oracle.emitter_scale * err_point > budget)
+        cubature |= leaf_e & (err_point > budget)
     bad_e[overlap] = np.inf
     bad_r[overlap] = np.inf
     return bad_e, bad_r, cubature

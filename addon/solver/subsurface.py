@@ -478,5 +478,8 @@ def _budget(stale, score, budget):
     flat = np.concatenate([np.where(m, sc, -1.0) for m, sc in zip(stale, score, strict=True)])
     if np.count_nonzero(flat > 0) <= budget:
         return stale
-    cut = np.partition(flat, flat.size - budget)[flat.size - budget]
-    return [(sc >= cut) & m for sc, m in zip(score, stale, strict=True)]
+    # Exactly ``budget`` of them, whatever the ties.
+    pick = np.zeros(flat.size, dtype=bool)
+    pick[np.argpartition(flat, flat.size - budget)[flat.size - budget :]] = True
+    ends = np.cumsum([0] + [m.size for m in stale])
+    return [pick[lo:hi] & m for lo, hi, m in zip(ends[:-1], ends[1:], stale, strict=True)]
