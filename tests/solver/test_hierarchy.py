@@ -46,6 +46,19 @@ def test_cluster_tree_is_a_tree_over_every_face(mesh):
     _check_tree(tree, len(f))
 
 
+@pytest.mark.parametrize("mesh", ["ball", "grid"])
+def test_cluster_tree_is_balanced(mesh):
+    """Every level merges almost every cluster (a maximal matching): the
+    depth stays near log2 F and no node gathers many children. A matching
+    that stalls leaves clusters unmerged until they all fall into one flat
+    root, and the links at the top of the tree then grow as its square."""
+    v, f = ball(5) if mesh == "ball" else grid(48)
+    tree = build_cluster_tree(v, f)
+    _check_tree(tree, len(f))
+    assert tree.depth.max() <= np.log2(len(f)) + 3
+    assert np.diff(tree.child_ptr).max() <= 6
+
+
 def test_face_groups_each_root_a_subtree():
     """Faces labelled by the coarse cell they lie in (as a subdivided mesh's
     faces by cage polygon, here in scrambled order, one group in two pieces)
