@@ -581,6 +581,16 @@ def staleness(geom, moved, r, e, material):
     """Estimated relative change (k,) of link coefficients from node motion:
     the kernel's log-derivative ``3/d + sigma_tr`` times the motion of both
     ends (d the centroid distance, at least the node radii)."""
-    d = np.linalg.norm(geom.centroid[r] - geom.centroid[e], axis=1)
-    d = np.maximum(d, geom.radius[r] + geom.radius[e] + float(material.z_r.min()))
-    return (3.0 / d + float(material.sigma_tr.max())) * (moved[r] + moved[e])
+    m = np.take(moved, r) + np.take(moved, e)
+    out = np.zeros(r.shape[0])
+    # Links whose ends did not move are not stale: skip their distances.
+    idx = np.flatnonzero(m > 0)
+    if idx.size == 0:
+        return out
+    ri, ei = np.take(r, idx), np.take(e, idx)
+    dd = np.zeros(idx.size)
+    for axis in geom.centroid.T:
+        dd += (np.take(axis, ri) - np.take(axis, ei)) ** 2
+    d = np.maximum(np.sqrt(dd), np.take(geom.radius, ri) + np.take(geom.radius, ei) + float(material.z_r.min()))
+    out[idx] = (3.0 / d + float(material.sigma_tr.max())) * m[idx]
+    return out

@@ -187,7 +187,8 @@ class SubsurfaceSolver:
         kc = int(links.bounds[2])
         for run in range(len(lk.RUNS)):
             lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
-            idx = slice(lo, hi) if redo is None else lo + np.flatnonzero(redo[lo:hi])
+            whole = redo is None or bool(redo[lo:hi].all())
+            idx = slice(lo, hi) if whole else lo + np.flatnonzero(redo[lo:hi])
             r, e = links.recv[idx], links.emit[idx]
             if r.size == 0:
                 continue
@@ -196,9 +197,9 @@ class SubsurfaceSolver:
                 store, at = links.cluster_coef, idx
             else:
                 store = links.leaf_coef[None]
-                at = slice(lo - kc, hi - kc) if redo is None else idx - kc
-            # Contiguous runs are written in place; subsets through a copy.
-            out = store[:, :, at] if redo is None else None
+                at = slice(lo - kc, hi - kc) if whole else idx - kc
+            # Whole runs are written in place; subsets through a copy.
+            out = store[:, :, at] if whole else None
             if run == 4:
                 tol, point = self.oracle.form_factor_tolerance, self.near_field == "point"
                 into = None if out is None else out[0]
@@ -208,7 +209,7 @@ class SubsurfaceSolver:
                 out = lk.far_coefficients(
                     self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, run < 2, out
                 )
-            if redo is not None:
+            if not whole:
                 store[:, :, at] = out
             seconds[run == 4] += time.perf_counter() - t
         return seconds
@@ -248,8 +249,8 @@ class SubsurfaceSolver:
         since their coefficients were computed to change them by more than a
         tenth of the tolerance (``links.staleness``). When more than half are
         stale (and there is no ``update_budget``), the whole oracle runs
-        again (``_relink_all``); otherwise only the stale links are
-        (``_relink_stale``)."""
+        again (``_relink_all``; from scratch when nine in ten are stale);
+        otherwise only the stale links are (``_relink_stale``)."""
         if len(parts) > _MAX_PARTS:
             parts = [lk.concatenate(parts)]
         moved = lk.node_motion(self._reference, self.geom, self.material)
@@ -257,6 +258,10 @@ class SubsurfaceSolver:
         score = [lk.staleness(self.geom, moved, p.recv, p.emit, self.material) for p in parts]
         stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
+        if self.update_budget is None and n_stale > 0.9 * n_live:
+            # Too little to keep for the matching to pay.
+            self._reference = lk.snapshot(self.geom)
+            return self._link()
         if self.update_budget is None and n_stale > 0.5 * n_live:
             return self._relink_all(parts, moved, limit)
         if self.update_budget is not None:
