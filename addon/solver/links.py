@@ -164,8 +164,14 @@ def arrange(n_leaves, far, cubature, near, by_receiver):
     kind = np.concatenate([2 * leaf + cubature, np.full(near.shape[0], 4)]).astype(np.int64)
     recv = np.concatenate([far[:, 0], near[:, 0]])
     emit = np.concatenate([far[:, 1], near[:, 1]])
-    key = kind * (int(recv.max(initial=0)) + 1) + recv if by_receiver else kind.astype(np.uint8)
-    order = np.argsort(key, kind="stable")
+    if by_receiver:
+        n = int(recv.max(initial=0)) + 1
+        key = kind * n + recv
+        # An unstable sort of 32-bit keys is several times faster (SIMD), and
+        # the order of a receiver's links does not matter.
+        order = np.argsort(key.astype(np.int32) if len(RUNS) * n < 2**31 else key)
+    else:
+        order = np.argsort(kind.astype(np.uint8), kind="stable")
     bounds = np.searchsorted(kind[order], np.arange(len(RUNS) + 1))
     k, kc = recv.shape[0], int(bounds[2])
     coef = (np.zeros((7, 3, kc), dtype=COEF_DTYPE), np.zeros((3, k - kc), dtype=COEF_DTYPE))
@@ -248,15 +254,26 @@ def refine(tree, geom, material, oracle, start=None):
 
 def link_badness(geom, is_leaf, r, e, material, oracle):
     """``_link_badness`` in blocks small enough for the temporaries to stay
-    in cache."""
+    in cache, in single precision: the oracle compares estimates with
+    budgets, which need no more (and it runs twice as fast)."""
     k = r.shape[0]
-    bad_e, bad_r, cubature = np.empty(k), np.empty(k), np.empty(k, dtype=bool)
+    bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
+    if not isinstance(oracle, SolidAngleOracle):
+        geom = _Single(geom)
 
     def block(lo, hi):
         bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = _link_badness(geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle)
 
     _for_blocks(block, k, _BLOCK)
     return bad_e, bad_r, cubature
+
+
+class _Single:
+    """The node geometry the oracle reads, in single precision."""
+
+    def __init__(self, geom):
+        for name in ("centroid", "normal", "radius", "area", "flatness"):
+            setattr(self, name, getattr(geom, name).astype(np.float32))
 
 
 def _open(tree, nchild, r, e, side):
@@ -325,12 +342,13 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
     leaf_e = np.take(is_leaf, e)
     area = np.take(geom.area, e)
     k = r.shape[0]
-    bad_e, bad_r = np.zeros(k), np.zeros(k)
+    bad_e, bad_r = np.zeros(k, dtype=w.dtype), np.zeros(k, dtype=w.dtype)
     cubature = np.zeros(k, dtype=bool)
     overlap = np.zeros(k, dtype=bool)
     R_total = material.total_diffuse_reflectance
     for c in range(3):
-        z_r, z_v, sigma = material.z_r[c], material.z_v[c], material.sigma_tr[c]
+        # Python floats, which keep single-precision arrays single.
+        z_r, z_v, sigma = float(material.z_r[c]), float(material.z_v[c]), float(material.sigma_tr[c])
         near_r = np.sqrt(np.maximum(ww + 2.0 * z_r * wN + z_r**2, 0.0)) - reach
         near_v = np.sqrt(np.maximum(ww - 2.0 * z_v * wN + z_v**2, 0.0)) - reach
         sep = np.minimum(near_r, near_v)
@@ -349,11 +367,11 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
         # At the closest approach: the kernel there bounds it over both nodes.
         transport = (
             area
-            * (material.alpha_prime[c] / (4.0 * np.pi))
+            * float(material.alpha_prime[c] / (4.0 * np.pi))
             * (pole_term(np.maximum(near_r, z_r), z_r, sigma) + pole_term(np.maximum(near_v, z_v), z_v, sigma))
         )
         # Budget per channel: relative to the link, or absolute against R_d total.
-        budget = np.maximum(oracle.relative, oracle.absolute * R_total[c] / np.maximum(transport, 1e-300))
+        budget = np.maximum(oracle.relative, float(oracle.absolute * R_total[c]) / np.maximum(transport, 1e-30))
         bad_e = np.maximum(bad_e, err_e / budget)
         # Whatever the budget, the receiver may span at most q = 5 of the
         # kernel's length: beyond that the linear push-down of e^{-q} is
