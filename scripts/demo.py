@@ -176,3 +176,7 @@ def run(args):
 
 if __name__ == "__main__":
     main(sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else sys.argv[1:])
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from render import finish
+
+    finish()

@@ -15,6 +15,7 @@ linear float, PNG is 8-bit through the scene's view transform.
 """
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -27,6 +28,18 @@ ENGINES = {
     "CYCLES": "CYCLES",
     "WORKBENCH": "BLENDER_WORKBENCH",
 }
+
+
+def finish():
+    """End a run through the bpy module. bpy 4.2 segfaults at interpreter
+    exit once any property with an update callback has been registered
+    (reproduced without Waxwork: one ``BoolProperty(update=...)``
+    registered and unregistered), so there the process leaves with
+    ``os._exit`` once its output is flushed; elsewhere normally."""
+    if bpy.app.binary_path == "" and bpy.app.version < (4, 3, 0):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
 
 def parse_frames(text):
@@ -143,3 +156,4 @@ def run(args, runtime):
 if __name__ == "__main__":
     argv = sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else sys.argv[1:]
     main(argv)
+    finish()

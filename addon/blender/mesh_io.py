@@ -261,6 +261,9 @@ def write_radiance(obj, rgba):
         mesh.clear_geometry()
         mesh.vertices.add(n)
     ensure_attribute(mesh).data.foreach_set("color", rgba)
+    # 5.x tags the mesh in foreach_set; 4.2 does not, and would keep showing
+    # the old colours.
+    mesh.update_tag()
 
 
 def remove_transfer(obj):

@@ -3,6 +3,7 @@ tree, isolated user resources (set before bpy is imported), and an empty
 scene plus fresh runtime state for every test."""
 
 import os
+import sys
 import tempfile
 
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="waxwork-user-"))
@@ -26,3 +27,21 @@ def empty_scene(waxwork_registered):
     bpy.ops.wm.read_homefile(use_empty=True)
     RUNTIME.reset()
     yield bpy.context.scene
+
+
+_EXIT = {}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT["status"] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """The bpy 4.2 module segfaults at interpreter exit once a property with
+    an update callback has been registered (``scripts/render.py: finish``):
+    there, leave with pytest's own exit status once everything is reported."""
+    if bpy.app.binary_path == "" and bpy.app.version < (4, 3, 0) and "status" in _EXIT:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT["status"])

@@ -145,6 +145,11 @@ CASES = {
 @pytest.mark.parametrize("case", list(CASES))
 def test_white_diffuse_plane_renders_as_irradiance_over_pi(tmp_path, case):
     kind, location, rotation, settings, samples, rtol = CASES[case]
+    settings = dict(settings)
+    rna = getattr(bpy.types, f"{kind.capitalize()}Light").bl_rna.properties
+    missing = [key for key in settings if key not in rna]
+    if missing:
+        pytest.skip(f"bpy {bpy.app.version_string} lights have no {', '.join(missing)} setting")
     ob = scenes.light(kind, location, settings.pop("energy"), **settings)
     ob.rotation_euler = rotation
     ob.visible_camera = False
