@@ -49,17 +49,21 @@ def push_down(tree, geom, acc, leaf_normal):
 
     A leaf at x with normal N receives, from each ancestor a (itself
     included), ``v_a + g_a.(x - x_a) + h_a.(N - N_a)``; the terms that depend
-    on the ancestor only are added over its leaf range with a difference array.
+    on the ancestor only are summed down the tree, one depth at a time.
     """
     L = tree.n_leaves
     x_a, N_a = geom.centroid, geom.normal
     const = acc[:, 0] - np.einsum("njc,nj->nc", acc[:, 1:4], x_a) - np.einsum("njc,nj->nc", acc[:, 4:7], N_a)
     parts = np.concatenate([const[:, None, :], acc[:, 1:7]], axis=1).reshape(acc.shape[0], -1)
-    leaf_sum = np.empty((L, parts.shape[1]))
-    for j in range(parts.shape[1]):
-        d = np.bincount(tree.leaf_lo, weights=parts[:, j], minlength=L + 1)
-        d -= np.bincount(tree.leaf_hi, weights=parts[:, j], minlength=L + 1)
-        leaf_sum[:, j] = np.cumsum(d)[:L]
-    leaf_sum = leaf_sum.reshape(L, 7, 3)
+    # Top-down: each node adds its parent's running sum. Internal nodes are
+    # numbered after the leaves by decreasing depth, so each depth is a slice.
+    minus_depth = -tree.depth[L:]
+    below_root = -np.arange(1, 1 - minus_depth.min(initial=0))
+    starts = L + np.searchsorted(minus_depth, below_root, side="left")
+    stops = L + np.searchsorted(minus_depth, below_root, side="right")
+    for lo, hi in zip(starts, stops, strict=True):
+        parts[lo:hi] += parts[tree.parent[lo:hi]]
+    parts[:L] += parts[tree.parent[:L]]
+    leaf_sum = parts[:L].reshape(L, 7, 3)
     x, N = geom.centroid[:L], leaf_normal
     return leaf_sum[:, 0] + np.einsum("ljc,lj->lc", leaf_sum[:, 1:4], x) + np.einsum("ljc,lj->lc", leaf_sum[:, 4:7], N)
