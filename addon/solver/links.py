@@ -352,7 +352,7 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
         near_r = np.sqrt(np.maximum(ww + 2.0 * z_r * wN + z_r**2, 0.0)) - reach
         near_v = np.sqrt(np.maximum(ww - 2.0 * z_v * wN + z_v**2, 0.0)) - reach
         sep = np.minimum(near_r, near_v)
-        over = ~(sep > 0)
+        over = ~(sep > 1e-9)  # touching counts as overlapping (and 3 / sep stays finite)
         overlap |= over
         sep = np.where(over, 1.0, sep)
         kappa = 3.0 / sep + sigma
@@ -360,10 +360,13 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
         # is good enough, else the 7-point rule.
         # The scale is measured for the moments' estimate; the 7-point
         # rule's bound is a measured one already.
-        err_point = oracle.emitter_scale * (r_e * kappa) ** 3 / 6.0
-        err_cubature = 0.1 * (r_e / sep) ** 6 + (sigma * r_e) ** 6 / 720.0
+        # Ratios capped where any would fail anyway, so that no power
+        # overflows single precision.
+        q_e, q_r, eta = (np.minimum(x, 1e5) for x in (r_e * kappa, r_r * kappa, r_e / sep))
+        err_point = oracle.emitter_scale * q_e**3 / 6.0
+        err_cubature = 0.1 * eta**6 + np.minimum(sigma * r_e, 1e5) ** 6 / 720.0
         err_e = np.where(leaf_e, np.minimum(err_point, err_cubature), err_point)
-        err_r = (r_r * kappa) ** 2 / 2.0
+        err_r = q_r**2 / 2.0
         # At the closest approach: the kernel there bounds it over both nodes.
         transport = (
             area
@@ -376,7 +379,7 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
         # Whatever the budget, the receiver may span at most q = 5 of the
         # kernel's length: beyond that the linear push-down of e^{-q} is
         # meaningless (and can go negative).
-        bad_r = np.maximum(bad_r, np.maximum(oracle.receiver_scale * err_r / budget, 0.2 * r_r * kappa))
+        bad_r = np.maximum(bad_r, np.maximum(oracle.receiver_scale * err_r / budget, 0.2 * q_r))
         cubature |= leaf_e & (err_point > budget)
     bad_e[overlap] = np.inf
     bad_r[overlap] = np.inf
