@@ -120,6 +120,9 @@ class Links:
     dead : (k,) bool
         Links dropped by a local re-link (incremental mode): their
         coefficients are zero and they count for nothing.
+    epoch : (k,) uint8
+        Row of the ``History`` whose geometry each coefficient was computed
+        at (incremental mode).
     """
 
     recv: np.ndarray
@@ -129,10 +132,13 @@ class Links:
     leaf_coef: np.ndarray
     by_receiver: bool = True
     dead: np.ndarray = None
+    epoch: np.ndarray = None
 
     def __post_init__(self):
         if self.dead is None:
             self.dead = np.zeros(self.recv.shape[0], dtype=bool)
+        if self.epoch is None:
+            self.epoch = np.zeros(self.recv.shape[0], dtype=np.uint8)
 
     @property
     def count(self):
@@ -182,12 +188,13 @@ def concatenate(parts):
     """One unsorted link set of the live links of ``parts`` (a list of
     ``Links``), coefficients included."""
     kinds = [p.kind for p in parts]
-    recv, emit, cluster, leaf, sizes = [], [], [], [], np.zeros(len(RUNS), dtype=np.int64)
+    recv, emit, epoch, cluster, leaf, sizes = [], [], [], [], [], np.zeros(len(RUNS), dtype=np.int64)
     for run in range(len(RUNS)):
         for p, kind in zip(parts, kinds, strict=True):
             idx = np.flatnonzero(~p.dead & (kind == run))
             recv.append(p.recv[idx])
             emit.append(p.emit[idx])
+            epoch.append(p.epoch[idx])
             sizes[run] += idx.size
             if run < 2:
                 cluster.append(np.take(p.cluster_coef, idx, axis=-1))
@@ -201,6 +208,7 @@ def concatenate(parts):
         np.concatenate(cluster, axis=-1),
         np.concatenate(leaf, axis=-1),
         by_receiver=False,
+        epoch=np.concatenate(epoch),
     )
 
 
@@ -567,51 +575,125 @@ def _unit(n):
     return out
 
 
-@dataclass
-class Reference:
-    """Node geometry (centroid (n, 3), normal (n, 3), radius (n,)) at which
-    kept coefficients were computed (incremental mode)."""
+class History:
+    """Node geometry at the updates whose coefficients are still in use
+    (incremental mode): row h holds every node's centroid, normal and radius
+    at the update where the links of epoch h (``Links.epoch``) got their
+    coefficients, so each link is judged against the geometry it was
+    computed at. Rows no live link uses are dropped (``compact``); when
+    ``full`` (one row short of ``capacity``, kept for the update at hand),
+    the update recomputes the oldest links, so that their row goes.
 
-    centroid: np.ndarray
-    normal: np.ndarray
-    radius: np.ndarray
+    ``data`` (7, capacity, n) float32: centroid x, y, z, normal x, y, z and
+    radius, one component per plane, so that a link's values are flat takes.
+    """
+
+    def __init__(self, geom, capacity=16):
+        self.data = np.empty((7, capacity, geom.centroid.shape[0]), dtype=np.float32)
+        self.rows = 0
+        self.push(geom)
+
+    @property
+    def full(self):
+        return self.rows >= self.data.shape[1] - 1
+
+    def push(self, geom):
+        """Add the current geometry; returns its row (the new epoch)."""
+        h = self.rows
+        self.data[:, h] = components(geom)
+        self.rows += 1
+        return h
+
+    def compact(self, parts):
+        """Drop the rows no live link of ``parts`` uses, renumbering epochs."""
+        used = np.zeros(self.rows, dtype=bool)
+        for p in parts:
+            used |= np.bincount(p.epoch[~p.dead], minlength=self.rows)[: self.rows] > 0
+        if used.all():
+            return
+        keep = np.flatnonzero(used)
+        renumber = (np.cumsum(used) - 1).astype(np.uint8)
+        for p in parts:
+            p.epoch = renumber[p.epoch]
+        self.data[:, : keep.size] = self.data[:, keep]
+        self.rows = keep.size
+
+    def motion(self, geom, material):
+        """How far each node has moved since each row (rows, n), mm: centroid
+        shift, radius change, and the poles' shift from its normal's turn."""
+        d = components(geom)[:, None, :] - self.data[:, : self.rows]
+        return (
+            np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+            + np.abs(d[6])
+            + float(material.z_v.max()) * np.sqrt(d[3] ** 2 + d[4] ** 2 + d[5] ** 2)
+        )
+
+    def at(self, epoch, nodes):
+        """The 7 components (a list of (k,) arrays) of ``nodes`` (k,) at their
+        links' ``epoch``."""
+        n = self.data.shape[2]
+        flat = epoch.astype(np.int64) * n + nodes
+        return [np.take(self.data[j].reshape(-1), flat) for j in range(7)]
 
 
-def snapshot(geom):
-    return Reference(geom.centroid.copy(), geom.normal.copy(), geom.radius.copy())
+def components(geom):
+    """Node centroid, normal and radius as (7, n): one component per row."""
+    return np.concatenate([geom.centroid.T, geom.normal.T, geom.radius[None]])
 
 
-def refresh(ref, geom, nodes):
-    """Take the current geometry as the reference of ``nodes`` (mask)."""
-    ref.centroid[nodes] = geom.centroid[nodes]
-    ref.normal[nodes] = geom.normal[nodes]
-    ref.radius[nodes] = geom.radius[nodes]
-
-
-def node_motion(ref, geom, material):
-    """How far each node (n,) has moved since its reference, mm: centroid
-    shift, radius change, and the poles' shift from its normal's turn."""
-    return (
-        np.linalg.norm(geom.centroid - ref.centroid, axis=1)
-        + np.abs(geom.radius - ref.radius)
-        + float(material.z_v.max()) * np.linalg.norm(geom.normal - ref.normal, axis=1)
-    )
-
-
-def staleness(geom, moved, r, e, material):
-    """Estimated relative change (k,) of link coefficients from node motion:
+def staleness(geom, motion, r, e, epoch, material, limit):
+    """Estimated relative change (k,) of link coefficients since their epoch:
     the kernel's log-derivative ``3/d + sigma_tr`` times the motion of both
-    ends (d the centroid distance, at least the node radii)."""
-    m = np.take(moved, r) + np.take(moved, e)
-    out = np.zeros(r.shape[0])
-    # Links whose ends did not move are not stale: skip their distances.
-    idx = np.flatnonzero(m > 0)
-    if idx.size == 0:
-        return out
-    ri, ei = np.take(r, idx), np.take(e, idx)
-    dd = np.zeros(idx.size)
-    for axis in geom.centroid.T:
-        dd += (np.take(axis, ri) - np.take(axis, ei)) ** 2
-    d = np.maximum(np.sqrt(dd), np.take(geom.radius, ri) + np.take(geom.radius, ei) + float(material.z_r.min()))
-    out[idx] = (3.0 / d + float(material.sigma_tr.max())) * m[idx]
+    ends (``History.motion``; d the centroid distance, at least the node
+    radii plus z_r). Values that cannot exceed ``limit`` (bounded with d at
+    its least) are left at their bound."""
+    n = motion.shape[1]
+    row = epoch.astype(np.int64) * n
+    flat = motion.ravel()
+    m = np.take(flat, row + r) + np.take(flat, row + e)
+    z, sigma = float(material.z_r.min()), float(material.sigma_tr.max())
+    out = (3.0 / (np.take(geom.radius, r) + np.take(geom.radius, e) + z) + sigma) * m
+    idx = np.flatnonzero(out > limit)
+    if idx.size:
+        out[idx] = _log_derivative(geom, np.take(r, idx), np.take(e, idx), material) * m[idx]
     return out
+
+
+def rigid_staleness(history, current, geom, r, e, epoch, material):
+    """``staleness`` from the change of e's placement relative to r (k,):
+    zero when both moved as one rigid body. A leaf receiver's value depends
+    on nothing else: the emitter's distances to the receiver's poles
+    (``|d|`` and ``d.N``, d from receiver to emitter) and the emitter's
+    plane (``d.n_e``, ``N.n_e``), the invariants of any rotation. A cluster
+    receiver's gradients turn with the part, so this is for leaf receivers
+    only. ``current`` is ``components(geom)``."""
+    then_e = history.at(epoch, e)
+    now_e = [np.take(c, e) for c in current]
+    now = _placement([np.take(c, r) for c in current], now_e)
+    then = _placement(history.at(epoch, r), then_e)
+    m = np.abs(now_e[6] - then_e[6])
+    for j, weight in enumerate((1.0, 1.0, 1.0, float(material.z_v.max()))):
+        m += weight * np.abs(now[j] - then[j])
+    return _log_derivative(geom, r, e, material) * m
+
+
+def _placement(a_r, a_e):
+    """Rotation invariants of emitters (components ``a_e``, a list of 7
+    (k,) arrays) seen from receivers (``a_r``): ``|d|``, ``d.N``,
+    ``d.n_e``, ``N.n_e``."""
+    d = [a_e[i] - a_r[i] for i in range(3)]
+
+    def dot(u, v):
+        return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+    return np.sqrt(dot(d, d)), dot(d, a_r[3:6]), dot(d, a_e[3:6]), dot(a_r[3:6], a_e[3:6])
+
+
+def _log_derivative(geom, r, e, material):
+    """``3/d + sigma_tr`` (k,): the kernel's relative change per mm of motion
+    (d the centroid distance, at least the node radii plus z_r)."""
+    dd = np.zeros(r.shape[0])
+    for axis in geom.centroid.T:
+        dd += (np.take(axis, r) - np.take(axis, e)) ** 2
+    d = np.maximum(np.sqrt(dd), np.take(geom.radius, r) + np.take(geom.radius, e) + float(material.z_r.min()))
+    return 3.0 / d + float(material.sigma_tr.max())

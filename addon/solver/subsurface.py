@@ -72,7 +72,8 @@ class SubsurfaceSolver:
     ----------
     stats : dict
         Figures from the last solve: faces, leaves, nodes, links (far, near),
-        candidates tested, recomputed coefficients, seconds per phase.
+        candidates tested, recomputed coefficients, stale near links kept
+        because their ends moved as one rigid body, seconds per phase.
     face_groups : bool
         Whether the cluster tree was built within ``face_groups``.
     update_budget : int or None
@@ -141,7 +142,7 @@ class SubsurfaceSolver:
         self._readout = self._slot if self.subdivision is None else self._slot[self.subdivision.centre]
         self._build_seconds = time.perf_counter() - t
         self._links = None
-        self._reference = None  # node geometry the kept coefficients were computed at
+        self._history = None  # node geometry the kept coefficients were computed at
         self._moved = False
         self._link_stats = {}
         self._geometry_seconds = 0.0
@@ -231,6 +232,7 @@ class SubsurfaceSolver:
             parts=len(parts),
             recomputed=recomputed,
             new_links=new_links,
+            rigid_kept=0,
             seconds_refine=seconds_refine,
             seconds_far=seconds[0],
             seconds_near=seconds[1],
@@ -246,32 +248,73 @@ class SubsurfaceSolver:
     def _relink(self, parts):
         """Incremental: links for the moved geometry from the kept ``parts``
         (a list of ``Links``). Stale links are those whose nodes moved enough
-        since their coefficients were computed to change them by more than a
-        tenth of the tolerance (``links.staleness``). When more than half are
-        stale (and there is no ``update_budget``), the whole oracle runs
+        since their coefficients were computed (their epoch's geometry) to
+        change them by more than a tenth of the tolerance
+        (``links.staleness``); a leaf receiver's link is not stale if its
+        emitter kept its place relative to the receiver (a rigid motion of
+        the part both lie on: ``links.rigid_staleness``). When more than half
+        are stale (and there is no ``update_budget``), the whole oracle runs
         again (``_relink_all``; from scratch when nine in ten are stale);
         otherwise only the stale links are (``_relink_stale``)."""
         if len(parts) > _MAX_PARTS:
             parts = [lk.concatenate(parts)]
-        moved = lk.node_motion(self._reference, self.geom, self.material)
+        history = self._history
+        motion = history.motion(self.geom, self.material)
         limit = 0.1 * self.oracle.relative
-        score = [lk.staleness(self.geom, moved, p.recv, p.emit, self.material) for p in parts]
+        scored = [self._staleness(p.recv, p.emit, p.epoch, p.kind, motion, limit) for p in parts]
+        score = [sc for sc, _ in scored]
+        rigid_kept = sum(kept for _, kept in scored)
         stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
+        # With the history full, the oldest links are recomputed whatever the
+        # budget, and their row goes.
+        drop_oldest = history.full
+        oldest = [~p.dead & (p.epoch == 0) if drop_oldest else None for p in parts]
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
         if self.update_budget is None and n_stale > 0.9 * n_live:
             # Too little to keep for the matching to pay.
-            self._reference = lk.snapshot(self.geom)
-            return self._link()
-        if self.update_budget is None and n_stale > 0.5 * n_live:
-            return self._relink_all(parts, moved, limit)
+            self._history = lk.History(self.geom)
+            parts = self._link()
+            self._link_stats["rigid_kept"] = 0
+            return parts
         if self.update_budget is not None:
             stale = _budget(stale, score, int(self.update_budget))
-        return self._relink_stale(parts, stale)
+        if drop_oldest:
+            stale = [m | o for m, o in zip(stale, oldest, strict=True)]
+        now = history.push(self.geom)
+        if self.update_budget is None and n_stale > 0.5 * n_live:
+            parts = self._relink_all(parts, motion, limit, now, drop_oldest)
+        else:
+            parts = self._relink_stale(parts, stale, now)
+        history.compact(parts)
+        self._link_stats["rigid_kept"] = rigid_kept
+        return parts
 
-    def _relink_all(self, parts, moved, limit):
+    def _staleness(self, r, e, epoch, kind, motion, limit):
+        """Staleness (k,) of links, and how many the rigid test kept:
+        ``links.staleness``, or for near links
+        found stale, ``links.rigid_staleness`` where it is less (the test
+        costs about what a far coefficient does, a fifth of a form factor).
+        It is tried on every 64th of them first, and skipped when fewer than
+        one in ten of those pass (a deformation, not a motion of rigid
+        parts): then it would cost without sparing."""
+        score = lk.staleness(self.geom, motion, r, e, epoch, self.material, limit)
+        idx = np.flatnonzero((score > limit) & (kind == 4))
+        current = lk.components(self.geom)
+
+        def rigid(i):
+            return lk.rigid_staleness(self._history, current, self.geom, r[i], e[i], epoch[i], self.material)
+
+        kept = 0
+        if idx.size and np.mean(rigid(idx[::64]) <= limit) >= 0.1:
+            score[idx] = np.minimum(score[idx], rigid(idx))
+            kept = int(np.count_nonzero(score[idx] <= limit))
+        return score, kept
+
+    def _relink_all(self, parts, motion, limit, now, drop_oldest):
         """Re-run the oracle from the root (which promotes and demotes links),
-        keep the coefficients of links that are not stale, recompute the
-        rest, in one part sorted by receiver."""
+        keep the coefficients of links that are not stale (nor of epoch 0,
+        if ``drop_oldest``), recompute the rest, in one part sorted by
+        receiver."""
         old = parts[0] if len(parts) == 1 and not parts[0].dead.any() else lk.concatenate(parts)
         links, tested, t_refine = self._refine()
         n = self.tree.n_nodes
@@ -284,14 +327,15 @@ class SubsurfaceSolver:
                 _reuse(old_key[old_kc:], old.leaf_coef, new_key[kc:], links.leaf_coef),
             ]
         )
-        stale = lk.staleness(self.geom, moved, links.recv, links.emit, self.material)
-        redo = missing | (stale > limit)
+        _reuse(old_key, old.epoch, new_key, links.epoch)
+        stale, _ = self._staleness(links.recv, links.emit, links.epoch, links.kind, motion, limit)
+        redo = missing | (stale > limit) | (drop_oldest & (links.epoch == 0))
+        links.epoch[redo] = now
         seconds = self._coefficients(links, redo)
-        self._refresh([links], [redo])
         self._link_stats = self._stats([links], tested, t_refine, seconds, int(redo.sum()), int(missing.sum()))
         return [links]
 
-    def _relink_stale(self, parts, stale):
+    def _relink_stale(self, parts, stale, now):
         """Re-test the stale links only (at most ``update_budget`` of them,
         stalest first; the rest keep their coefficients until a later
         update): those the oracle still accepts with the same emitter rule get
@@ -322,29 +366,21 @@ class SubsurfaceSolver:
         far = np.concatenate([far, *switch])
         cubature = np.concatenate([cubature, *switch_cubature])
         new = lk.arrange(self.tree.n_leaves, far, cubature, near, by_receiver=False)
+        new.epoch[:] = now
         t_refine = time.perf_counter() - t0
         seconds = [0.0, 0.0]
         for p, redo in [*zip(parts, stale, strict=True), (new, None)]:
             seconds = np.add(seconds, self._coefficients(p, redo))
+            if redo is not None:
+                p.epoch[redo] = now
         kept, masks = [], []
         for p, m in [*zip(parts, stale, strict=True), (new, np.ones(new.recv.shape[0], dtype=bool))]:
             if p.count:
                 kept.append(p)
                 masks.append(m)
-        self._refresh(kept, masks)
         recomputed = sum(int(np.count_nonzero(m & ~p.dead)) for p, m in zip(kept, masks, strict=True))
         self._link_stats = self._stats(kept, tested + more, t_refine, seconds, recomputed, new.count)
         return kept
-
-    def _refresh(self, parts, redo):
-        """Nodes none of whose live links kept an old coefficient take the
-        current geometry as their reference."""
-        kept = np.zeros(self.tree.n_nodes, dtype=bool)
-        for p, r in zip(parts, redo, strict=True):
-            old = ~p.dead & ~r
-            kept[p.recv[old]] = True
-            kept[p.emit[old]] = True
-        lk.refresh(self._reference, self.geom, ~kept)
 
     # -- evaluation --------------------------------------------------------------
 
@@ -380,7 +416,7 @@ class SubsurfaceSolver:
         parts = self._links
         if self.mode == "on-the-fly" or parts is None or (self._moved and self.mode == "render"):
             parts = self._link()
-            self._reference = lk.snapshot(self.geom)
+            self._history = lk.History(self.geom) if self.mode == "incremental" else None
         elif self._moved:
             parts = self._relink(parts)
         self._moved = False
@@ -397,7 +433,13 @@ class SubsurfaceSolver:
             links_per_face=self._link_stats["links"] / len(self.faces),
         )
         self._link_stats = dict(
-            self._link_stats, recomputed=0, new_links=0, seconds_refine=0.0, seconds_far=0.0, seconds_near=0.0
+            self._link_stats,
+            recomputed=0,
+            new_links=0,
+            rigid_kept=0,
+            seconds_refine=0.0,
+            seconds_far=0.0,
+            seconds_near=0.0,
         )
         self._geometry_seconds = 0.0
         return B

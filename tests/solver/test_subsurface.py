@@ -117,6 +117,58 @@ def test_incremental_relinks_only_stale_links_after_a_local_deformation():
     assert max(parts) == _MAX_PARTS + 1 and top < len(parts) - 1 and parts[top + 1] <= 2, parts
 
 
+def _rotated(v, part, angle):
+    """``v`` with the vertices ``part`` turned about z through their centroid."""
+    c, sn = np.cos(angle), np.sin(angle)
+    R = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+    w = v.copy()
+    centre = v[part].mean(axis=0)
+    w[part] = (v[part] - centre) @ R.T + centre
+    return w
+
+
+def test_incremental_keeps_links_within_a_part_that_turns_rigidly():
+    """Two balls 10 mm apart; one turns about its axis. Every link touching
+    it moved in absolute terms, but a near link within it sees its emitter
+    where it was: those keep their form factors, and the answer is still
+    that of a from-scratch solve on the same tree."""
+    v1, f1 = ball(2, radius=20.0)
+    v = np.concatenate([v1, v1 + [50.0, 0.0, 0.0]])
+    f = np.concatenate([f1, f1 + len(v1)])
+    m = Material.preset("marble")
+    E = sun(v, f)
+    s = SubsurfaceSolver(v, f, m, mode="incremental")
+    s.face_radiosity(E)
+    (links,) = s._links
+    near = slice(int(links.bounds[4]), None)
+    face = s.tree.order
+    inside = np.count_nonzero((face[links.recv[near]] >= len(f1)) & (face[links.emit[near]] >= len(f1)))
+    w = _rotated(v, np.arange(len(v)) >= len(v1), 0.4)
+    s.update_geometry(w)
+    B = s.face_radiosity(E)
+    assert inside > 1000 and s.stats["rigid_kept"] == inside, (s.stats["rigid_kept"], inside)
+    np.testing.assert_allclose(B, _same_tree(s, w, E), rtol=0.01)
+
+
+def test_incremental_sees_a_part_that_moves_away_and_back():
+    """A part bends, then returns to rest: links recomputed while it was bent
+    are judged against the geometry they were computed at, so at rest the
+    answer is that of the first solve again."""
+    v, f = grid(16, size=60.0)
+    m = Material.preset("marble")
+    E = np.ones((len(f), 3))
+    s = SubsurfaceSolver(v, f, m, mode="incremental")
+    B0 = s.face_radiosity(E)
+    corner = np.hypot(v[:, 0], v[:, 1]) < 12.0
+    for height in (2.0, 0.0):
+        w = v.copy()
+        w[corner, 2] += height * (12.0 - np.hypot(v[corner, 0], v[corner, 1])) / 12.0
+        s.update_geometry(w)
+        B = s.face_radiosity(E)
+    # Judged against a geometry per node instead of per link, 1.2e-4 was left.
+    np.testing.assert_allclose(B, B0, rtol=5e-5)
+
+
 def _same_tree(solver, vertices, E):
     """On-the-fly radiosity for ``vertices`` on ``solver``'s tree."""
     import copy
