@@ -366,11 +366,11 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
         kappa = 3.0 / sep + sigma
         # A leaf takes the centroid (with its exact second moment) where that
         # is good enough, else the 7-point rule.
-        # The scale is measured for the moments' estimate; the 7-point
-        # rule's bound is a measured one already.
         # Ratios capped where any would fail anyway, so that no power
         # overflows single precision.
         q_e, q_r, eta = (np.minimum(x, 1e5) for x in (r_e * kappa, r_r * kappa, r_e / sep))
+        # The scale is measured for the moments' estimate; the 7-point
+        # rule's bound is a measured one already.
         err_point = oracle.emitter_scale * q_e**3 / 6.0
         err_cubature = 0.1 * eta**6 + np.minimum(sigma * r_e, 1e5) ** 6 / 720.0
         err_e = np.where(leaf_e, np.minimum(err_point, err_cubature), err_point)
@@ -614,7 +614,8 @@ class History:
         keep = np.flatnonzero(used)
         renumber = (np.cumsum(used) - 1).astype(np.uint8)
         for p in parts:
-            p.epoch = renumber[p.epoch]
+            # Dead links' rows may be gone: they take row 0 (and count for nothing).
+            p.epoch = np.where(p.dead, 0, renumber[p.epoch]).astype(np.uint8)
         self.data[:, : keep.size] = self.data[:, keep]
         self.rows = keep.size
 

@@ -26,6 +26,8 @@ DEFAULT_TOLERANCE = 0.1
 MODES = ("render", "incremental", "on-the-fly")
 # Parts a local re-link may accumulate before they are merged into one.
 _MAX_PARTS = 8
+# Rows of node geometry the incremental mode keeps (``links.History``).
+_HISTORY_ROWS = 16
 HIERARCHIES = ("auto", "clusters", "subdivision")
 
 
@@ -250,9 +252,9 @@ class SubsurfaceSolver:
         (a list of ``Links``). Stale links are those whose nodes moved enough
         since their coefficients were computed (their epoch's geometry) to
         change them by more than a tenth of the tolerance
-        (``links.staleness``); a leaf receiver's link is not stale if its
-        emitter kept its place relative to the receiver (a rigid motion of
-        the part both lie on: ``links.rigid_staleness``). When more than half
+        (``links.staleness``); a near link is not stale if its emitter kept
+        its place relative to its receiver (a rigid motion of the part both
+        lie on: ``links.rigid_staleness``). When more than half
         are stale (and there is no ``update_budget``), the whole oracle runs
         again (``_relink_all``; from scratch when nine in ten are stale);
         otherwise only the stale links are (``_relink_stale``)."""
@@ -272,7 +274,7 @@ class SubsurfaceSolver:
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
         if self.update_budget is None and n_stale > 0.9 * n_live:
             # Too little to keep for the matching to pay.
-            self._history = lk.History(self.geom)
+            self._history = lk.History(self.geom, _HISTORY_ROWS)
             parts = self._link()
             self._link_stats["rigid_kept"] = 0
             return parts
@@ -291,12 +293,12 @@ class SubsurfaceSolver:
 
     def _staleness(self, r, e, epoch, kind, motion, limit):
         """Staleness (k,) of links, and how many the rigid test kept:
-        ``links.staleness``, or for near links
-        found stale, ``links.rigid_staleness`` where it is less (the test
-        costs about what a far coefficient does, a fifth of a form factor).
-        It is tried on every 64th of them first, and skipped when fewer than
-        one in ten of those pass (a deformation, not a motion of rigid
-        parts): then it would cost without sparing."""
+        ``links.staleness``, or for near links found stale,
+        ``links.rigid_staleness`` where it is less (the test costs what a far
+        link's re-test and coefficient do, a fifth of a form factor, so far
+        links do not take it). It is tried on every 64th of them first, and
+        skipped when fewer than one in ten of those pass (a deformation, not
+        a motion of rigid parts): then it would cost without sparing."""
         score = lk.staleness(self.geom, motion, r, e, epoch, self.material, limit)
         idx = np.flatnonzero((score > limit) & (kind == 4))
         current = lk.components(self.geom)
@@ -416,7 +418,7 @@ class SubsurfaceSolver:
         parts = self._links
         if self.mode == "on-the-fly" or parts is None or (self._moved and self.mode == "render"):
             parts = self._link()
-            self._history = lk.History(self.geom) if self.mode == "incremental" else None
+            self._history = None if self.mode == "on-the-fly" else lk.History(self.geom, _HISTORY_ROWS)
         elif self._moved:
             parts = self._relink(parts)
         self._moved = False

@@ -169,6 +169,31 @@ def test_incremental_sees_a_part_that_moves_away_and_back():
     np.testing.assert_allclose(B, B0, rtol=5e-5)
 
 
+def test_incremental_history_stays_bounded(monkeypatch):
+    """With room for four geometries, a bump growing over twelve frames keeps
+    at most three rows in use (the oldest links are recomputed when the
+    history is full), every live link's epoch names a row, and the answer
+    stays that of a from-scratch solve."""
+    import addon.solver.subsurface as subsurface
+
+    monkeypatch.setattr(subsurface, "_HISTORY_ROWS", 4)
+    v, f = grid(16, size=60.0)
+    E = np.ones((len(f), 3))
+    s = SubsurfaceSolver(v, f, Material.preset("marble"), mode="incremental")
+    s.face_radiosity(E)
+    corner = np.hypot(v[:, 0], v[:, 1]) < 12.0
+    rows = []
+    for k in range(1, 13):
+        w = v.copy()
+        w[corner, 2] += 0.2 * k * (12.0 - np.hypot(v[corner, 0], v[corner, 1])) / 12.0
+        s.update_geometry(w)
+        B = s.face_radiosity(E)
+        rows.append(s._history.rows)
+        assert all(int(p.epoch[~p.dead].max(initial=0)) < s._history.rows for p in s._links)
+        assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
+    assert max(rows) == 3 and rows.count(3) > 1, rows
+
+
 def _same_tree(solver, vertices, E):
     """On-the-fly radiosity for ``vertices`` on ``solver``'s tree."""
     import copy
