@@ -646,17 +646,26 @@ def staleness(geom, motion, r, e, epoch, material, limit):
     """Estimated relative change (k,) of link coefficients since their epoch:
     the kernel's log-derivative ``3/d + sigma_tr`` times the motion of both
     ends (``History.motion``; d the centroid distance, at least the node
-    radii plus z_r). Values that cannot exceed ``limit`` (bounded with d at
-    its least) are left at their bound."""
+    radii plus z_r). Values that cannot exceed ``limit`` are left at a bound
+    (d at its least, and then each node's largest motion over the rows)."""
     n = motion.shape[1]
-    row = epoch.astype(np.int64) * n
-    flat = motion.ravel()
-    m = np.take(flat, row + r) + np.take(flat, row + e)
     z, sigma = float(material.z_r.min()), float(material.sigma_tr.max())
-    out = (3.0 / (np.take(geom.radius, r) + np.take(geom.radius, e) + z) + sigma) * m
+    # First a bound from each node's largest motion over all rows and the
+    # least distance: most links of a pose end where nothing moved.
+    reach = (3.0 / z + sigma) * motion.max(axis=0)
+    out = np.take(reach, r) + np.take(reach, e)
     idx = np.flatnonzero(out > limit)
-    if idx.size:
-        out[idx] = _log_derivative(geom, np.take(r, idx), np.take(e, idx), material) * m[idx]
+    if idx.size == 0:
+        return out
+    ri, ei = np.take(r, idx), np.take(e, idx)
+    row = np.take(epoch, idx).astype(np.int64) * n
+    flat = motion.ravel()
+    m = np.take(flat, row + ri) + np.take(flat, row + ei)
+    bound = (3.0 / (np.take(geom.radius, ri) + np.take(geom.radius, ei) + z) + sigma) * m
+    out[idx] = bound
+    close = np.flatnonzero(bound > limit)
+    if close.size:
+        out[idx[close]] = _log_derivative(geom, np.take(ri, close), np.take(ei, close), material) * m[close]
     return out
 
 
