@@ -79,7 +79,9 @@ class SubsurfaceSolver:
     face_groups : bool
         Whether the cluster tree was built within ``face_groups``.
     update_budget : int or None
-        Incremental mode: most coefficients recomputed per update.
+        Incremental mode: most stale coefficients recomputed per update
+        (links new to the set, and the oldest links once the history of
+        geometries is full, come on top).
     near_field : {"form factor", "point"}
         How near links are integrated: the semi-analytic form factor, or (for
         comparison, as in the paper's Table 5) one point sample at the
