@@ -152,6 +152,15 @@ class Links:
         self.cluster_coef[:, :, idx[idx < kc]] = 0.0
         self.leaf_coef[:, idx[idx >= kc] - kc] = 0.0
 
+    def values(self, idx):
+        """The value coefficient (3, m) of links ``idx`` (m,) per channel."""
+        kc = int(self.bounds[2])
+        out = np.empty((3, idx.shape[0]), dtype=COEF_DTYPE)
+        cluster = idx < kc
+        out[:, cluster] = self.cluster_coef[0][:, idx[cluster]]
+        out[:, ~cluster] = self.leaf_coef[:, idx[~cluster] - kc]
+        return out
+
     @property
     def kind(self):
         """Run of each link (k,) int64."""
@@ -585,7 +594,7 @@ class History:
     the update recomputes the oldest links, so that their row goes.
 
     ``data`` (7, capacity, n) float32: centroid x, y, z, normal x, y, z and
-    radius, one component per plane, so that a link's values are flat takes.
+    radius, one component per plane.
     """
 
     def __init__(self, geom, capacity=16):
@@ -629,13 +638,6 @@ class History:
             + float(material.z_v.max()) * np.sqrt(d[3] ** 2 + d[4] ** 2 + d[5] ** 2)
         )
 
-    def at(self, epoch, nodes):
-        """The 7 components (a list of (k,) arrays) of ``nodes`` (k,) at their
-        links' ``epoch``."""
-        n = self.data.shape[2]
-        flat = epoch.astype(np.int64) * n + nodes
-        return [np.take(self.data[j].reshape(-1), flat) for j in range(7)]
-
 
 def components(geom):
     """Node centroid, normal and radius as (7, n): one component per row."""
@@ -667,36 +669,6 @@ def staleness(geom, motion, r, e, epoch, material, limit):
     if close.size:
         out[idx[close]] = _log_derivative(geom, np.take(ri, close), np.take(ei, close), material) * m[close]
     return out
-
-
-def rigid_staleness(history, current, geom, r, e, epoch, material):
-    """``staleness`` from the change of e's placement relative to r (k,):
-    zero when both moved as one rigid body. A leaf receiver's value depends
-    on nothing else: the emitter's distances to the receiver's poles
-    (``|d|`` and ``d.N``, d from receiver to emitter) and the emitter's
-    plane (``d.n_e``, ``N.n_e``), the invariants of any rotation. A cluster
-    receiver's gradients turn with the part, so this is for leaf receivers
-    only. ``current`` is ``components(geom)``."""
-    then_e = history.at(epoch, e)
-    now_e = [np.take(c, e) for c in current]
-    now = _placement([np.take(c, r) for c in current], now_e)
-    then = _placement(history.at(epoch, r), then_e)
-    m = np.abs(now_e[6] - then_e[6])
-    for j, weight in enumerate((1.0, 1.0, 1.0, float(material.z_v.max()))):
-        m += weight * np.abs(now[j] - then[j])
-    return _log_derivative(geom, r, e, material) * m
-
-
-def _placement(a_r, a_e):
-    """Rotation invariants of emitters (components ``a_e``, a list of 7
-    (k,) arrays) seen from receivers (``a_r``): ``|d|``, ``d.N``,
-    ``d.n_e``, ``N.n_e``."""
-    d = [a_e[i] - a_r[i] for i in range(3)]
-
-    def dot(u, v):
-        return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-
-    return np.sqrt(dot(d, d)), dot(d, a_r[3:6]), dot(d, a_e[3:6]), dot(a_r[3:6], a_e[3:6])
 
 
 def _log_derivative(geom, r, e, material):

@@ -74,8 +74,7 @@ class SubsurfaceSolver:
     ----------
     stats : dict
         Figures from the last solve: faces, leaves, nodes, links (far, near),
-        candidates tested, recomputed coefficients, stale near links kept
-        because their ends moved as one rigid body, seconds per phase.
+        candidates tested, recomputed coefficients, seconds per phase.
     face_groups : bool
         Whether the cluster tree was built within ``face_groups``.
     update_budget : int or None
@@ -236,7 +235,6 @@ class SubsurfaceSolver:
             parts=len(parts),
             recomputed=recomputed,
             new_links=new_links,
-            rigid_kept=0,
             seconds_refine=seconds_refine,
             seconds_far=seconds[0],
             seconds_near=seconds[1],
@@ -254,90 +252,46 @@ class SubsurfaceSolver:
         (a list of ``Links``). Stale links are those whose nodes moved enough
         since their coefficients were computed (their epoch's geometry) to
         change them by more than a tenth of the tolerance
-        (``links.staleness``); a near link is not stale if its emitter kept
-        its place relative to its receiver (a rigid motion of the part both
-        lie on: ``links.rigid_staleness``). When more than half
-        are stale (and there is no ``update_budget``), the whole oracle runs
-        again (``_relink_all``; from scratch when nine in ten are stale);
-        otherwise only the stale links are (``_relink_stale``)."""
+        (``links.staleness``, ``_staleness``). When more than half
+        are stale (and there is no ``update_budget``), the links are made
+        again from scratch (matching the old set to keep the rest measured
+        no faster); otherwise only the stale links are re-tested
+        (``_relink_stale``)."""
         if len(parts) > _MAX_PARTS:
             parts = [lk.concatenate(parts)]
         history = self._history
         motion = history.motion(self.geom, self.material)
         limit = 0.1 * self.oracle.relative
-        scored = [self._staleness(p.recv, p.emit, p.epoch, p.kind, motion, limit) for p in parts]
-        score = [sc for sc, _ in scored]
-        rigid_kept = sum(kept for _, kept in scored)
+        score = [self._staleness(p, motion, limit) for p in parts]
         stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
-        # With the history full, the oldest links are recomputed whatever the
-        # budget, and their row goes.
-        drop_oldest = history.full
-        oldest = [~p.dead & (p.epoch == 0) if drop_oldest else None for p in parts]
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
-        if self.update_budget is None and n_stale > 0.9 * n_live:
-            # Too little to keep for the matching to pay.
+        if self.update_budget is None and n_stale > 0.5 * n_live:
             self._history = lk.History(self.geom, _HISTORY_ROWS)
-            parts = self._link()
-            self._link_stats["rigid_kept"] = 0
-            return parts
+            return self._link()
         if self.update_budget is not None:
             stale = _budget(stale, score, int(self.update_budget))
-        if drop_oldest:
-            stale = [m | o for m, o in zip(stale, oldest, strict=True)]
+        if history.full:
+            # The oldest links are recomputed whatever the budget, and their row goes.
+            stale = [m | (~p.dead & (p.epoch == 0)) for m, p in zip(stale, parts, strict=True)]
         now = history.push(self.geom)
-        if self.update_budget is None and n_stale > 0.5 * n_live:
-            parts = self._relink_all(parts, motion, limit, now, drop_oldest)
-        else:
-            parts = self._relink_stale(parts, stale, now)
+        parts = self._relink_stale(parts, stale, now)
         history.compact(parts)
-        self._link_stats["rigid_kept"] = rigid_kept
         return parts
 
-    def _staleness(self, r, e, epoch, kind, motion, limit):
-        """Staleness (k,) of links, and how many the rigid test kept:
-        ``links.staleness``, or for near links found stale,
-        ``links.rigid_staleness`` where it is less (the test costs what a far
-        link's re-test and coefficient do, a fifth of a form factor, so far
-        links do not take it). It is tried on every 64th of them first, and
-        skipped when fewer than one in ten of those pass (a deformation, not
-        a motion of rigid parts): then it would cost without sparing."""
-        score = lk.staleness(self.geom, motion, r, e, epoch, self.material, limit)
-        idx = np.flatnonzero((score > limit) & (kind == 4))
-        current = lk.components(self.geom)
-
-        def rigid(i):
-            return lk.rigid_staleness(self._history, current, self.geom, r[i], e[i], epoch[i], self.material)
-
-        kept = 0
-        if idx.size and np.mean(rigid(idx[::64]) <= limit) >= 0.1:
-            score[idx] = np.minimum(score[idx], rigid(idx))
-            kept = int(np.count_nonzero(score[idx] <= limit))
-        return score, kept
-
-    def _relink_all(self, parts, motion, limit, now, drop_oldest):
-        """Re-run the oracle from the root (which promotes and demotes links),
-        keep the coefficients of links that are not stale (nor of epoch 0,
-        if ``drop_oldest``), recompute the rest, in one part sorted by
-        receiver."""
-        old = parts[0] if len(parts) == 1 and not parts[0].dead.any() else lk.concatenate(parts)
-        links, tested, t_refine = self._refine()
-        n = self.tree.n_nodes
-        old_key = (old.kind * n + old.recv) * n + old.emit
-        new_key = (links.kind * n + links.recv) * n + links.emit
-        kc, old_kc = int(links.bounds[2]), int(old.bounds[2])
-        missing = np.concatenate(
-            [
-                _reuse(old_key[:old_kc], old.cluster_coef, new_key[:kc], links.cluster_coef),
-                _reuse(old_key[old_kc:], old.leaf_coef, new_key[kc:], links.leaf_coef),
-            ]
-        )
-        _reuse(old_key, old.epoch, new_key, links.epoch)
-        stale, _ = self._staleness(links.recv, links.emit, links.epoch, links.kind, motion, limit)
-        redo = missing | (stale > limit) | (drop_oldest & (links.epoch == 0))
-        links.epoch[redo] = now
-        seconds = self._coefficients(links, redo)
-        self._link_stats = self._stats([links], tested, t_refine, seconds, int(redo.sum()), int(missing.sum()))
-        return [links]
+    def _staleness(self, links, motion, limit):
+        """Staleness (k,) of ``links`` (``links.staleness``). Like the
+        oracle's budget, the allowance is relative to the link's value or
+        absolute against ``R_d total``: a link whose value is small beside
+        ``R_d total`` may lag by more, its staleness scaled down by
+        ``relative / max(relative, absolute R_d total / value)``."""
+        score = lk.staleness(self.geom, motion, links.recv, links.emit, links.epoch, self.material, limit)
+        idx = np.flatnonzero(score > limit)
+        if idx.size:
+            oracle, R = self.oracle, self.material.total_diffuse_reflectance
+            value = np.abs(links.values(idx)).astype(np.float64)
+            ratio = np.min(oracle.absolute * R[:, None] / np.maximum(value, 1e-300), axis=0)
+            score[idx] *= oracle.relative / np.maximum(oracle.relative, ratio)
+        return score
 
     def _relink_stale(self, parts, stale, now):
         """Re-test the stale links only (at most ``update_budget`` of them,
@@ -440,7 +394,6 @@ class SubsurfaceSolver:
             self._link_stats,
             recomputed=0,
             new_links=0,
-            rigid_kept=0,
             seconds_refine=0.0,
             seconds_far=0.0,
             seconds_near=0.0,
@@ -508,20 +461,6 @@ class SubsurfaceSolver:
         B_fine = self._B_leaf[self._slot]
         a = self.geom.area[self._slot]
         return vertex_average(self._leaf_faces, self._leaf_vertices_mm.shape[0], B_fine, a)[: len(self.vertices)]
-
-
-def _reuse(old_keys, old_values, new_keys, out):
-    """Copy into ``out`` (..., k) the values (..., k_old) of links kept from
-    before (matched by key); returns the mask (k,) of new links that had
-    none."""
-    if old_keys.size == 0:
-        return np.ones(new_keys.shape, dtype=bool)
-    order = np.argsort(old_keys)
-    sk = old_keys[order]
-    pos = np.minimum(np.searchsorted(sk, new_keys), sk.size - 1)
-    found = sk[pos] == new_keys
-    out[..., np.flatnonzero(found)] = np.take(old_values, order[pos[found]], axis=-1)
-    return ~found
 
 
 def _budget(stale, score, budget):

@@ -117,37 +117,26 @@ def test_incremental_relinks_only_stale_links_after_a_local_deformation():
     assert max(parts) == _MAX_PARTS + 1 and top < len(parts) - 1 and parts[top + 1] <= 2, parts
 
 
-def _rotated(v, part, angle):
-    """``v`` with the vertices ``part`` turned about z through their centroid."""
-    c, sn = np.cos(angle), np.sin(angle)
-    R = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-    w = v.copy()
-    centre = v[part].mean(axis=0)
-    w[part] = (v[part] - centre) @ R.T + centre
-    return w
-
-
-def test_incremental_keeps_links_within_a_part_that_turns_rigidly():
-    """Two balls 10 mm apart; one turns about its axis. Every link touching
-    it moved in absolute terms, but a near link within it sees its emitter
-    where it was: those keep their form factors, and the answer is still
-    that of a from-scratch solve on the same tree."""
-    v1, f1 = ball(2, radius=20.0)
-    v = np.concatenate([v1, v1 + [50.0, 0.0, 0.0]])
-    f = np.concatenate([f1, f1 + len(v1)])
+def test_incremental_stays_with_a_pose_that_keeps_bending():
+    """Ten frames of a bend that goes further each time: links kept since
+    earlier frames must be found stale as the pose goes on, so the answer
+    stays within a tenth of the tolerance of a from-scratch solve. (A reuse
+    of near links judged by their centroids and normals only, blind to the
+    triangles' own shear, drifted to 4.0e-2 here.)"""
+    v, f = ball(4)
     m = Material.preset("marble")
     E = sun(v, f)
     s = SubsurfaceSolver(v, f, m, mode="incremental")
     s.face_radiosity(E)
-    (links,) = s._links
-    near = slice(int(links.bounds[4]), None)
-    face = s.tree.order
-    inside = np.count_nonzero((face[links.recv[near]] >= len(f1)) & (face[links.emit[near]] >= len(f1)))
-    w = _rotated(v, np.arange(len(v)) >= len(v1), 0.4)
-    s.update_geometry(w)
-    B = s.face_radiosity(E)
-    assert inside > 1000 and s.stats["rigid_kept"] == inside, (s.stats["rigid_kept"], inside)
-    np.testing.assert_allclose(B, _same_tree(s, w, E), rtol=0.01)
+    z = v[:, 2]
+    cut = np.quantile(z, 0.85)
+    for t in np.linspace(0.2, 2.0, 10):
+        w = v.copy()
+        w[:, 0] += 3.0 * t * (np.maximum(z - cut, 0.0) / (z.max() - cut)) ** 2
+        s.update_geometry(w)
+        B = s.face_radiosity(E)
+        assert s.stats["recomputed"] < 0.5 * s.stats["links"]
+    assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
 
 
 def test_incremental_sees_a_part_that_moves_away_and_back():
