@@ -262,6 +262,17 @@ class SubsurfaceSolver:
         history = self._history
         motion = history.motion(self.geom, self.material)
         limit = 0.1 * self.oracle.relative
+        if self.update_budget is None:
+            # Every 64th link first: a whole-mesh deformation goes straight
+            # to a new link set, without scoring every link.
+            sample = [np.flatnonzero(~p.dead)[::64] for p in parts]
+            hits = sum(
+                int(np.count_nonzero(self._staleness(p, motion, limit, i) > limit))
+                for p, i in zip(parts, sample, strict=True)
+            )
+            if hits > 0.6 * sum(i.size for i in sample):
+                self._history = lk.History(self.geom, _HISTORY_ROWS)
+                return self._link()
         score = [self._staleness(p, motion, limit) for p in parts]
         stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
@@ -278,19 +289,21 @@ class SubsurfaceSolver:
         history.compact(parts)
         return parts
 
-    def _staleness(self, links, motion, limit):
-        """Staleness (k,) of ``links`` (``links.staleness``). Like the
-        oracle's budget, the allowance is relative to the link's value or
-        absolute against ``R_d total``: a link whose value is small beside
-        ``R_d total`` may lag by more, its staleness scaled down by
-        ``relative / max(relative, absolute R_d total / value)``."""
-        score = lk.staleness(self.geom, motion, links.recv, links.emit, links.epoch, self.material, limit)
-        idx = np.flatnonzero(score > limit)
-        if idx.size:
+    def _staleness(self, links, motion, limit, idx=None):
+        """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
+        (``links.staleness``). Like the oracle's budget, the allowance is
+        relative to the link's value or absolute against ``R_d total``: a
+        link whose value is small beside ``R_d total`` may lag by more, its
+        staleness scaled down by ``relative / max(relative, absolute R_d
+        total / value)``."""
+        at = slice(None) if idx is None else idx
+        score = lk.staleness(self.geom, motion, links.recv[at], links.emit[at], links.epoch[at], self.material, limit)
+        hot = np.flatnonzero(score > limit)
+        if hot.size:
             oracle, R = self.oracle, self.material.total_diffuse_reflectance
-            value = np.abs(links.values(idx)).astype(np.float64)
+            value = np.abs(links.values(hot if idx is None else idx[hot])).astype(np.float64)
             ratio = np.min(oracle.absolute * R[:, None] / np.maximum(value, 1e-300), axis=0)
-            score[idx] *= oracle.relative / np.maximum(oracle.relative, ratio)
+            score[hot] *= oracle.relative / np.maximum(oracle.relative, ratio)
         return score
 
     def _relink_stale(self, parts, stale, now):
