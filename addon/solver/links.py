@@ -152,15 +152,6 @@ class Links:
         self.cluster_coef[:, :, idx[idx < kc]] = 0.0
         self.leaf_coef[:, idx[idx >= kc] - kc] = 0.0
 
-    def values(self, idx):
-        """The value coefficient (3, m) of links ``idx`` (m,) per channel."""
-        kc = int(self.bounds[2])
-        out = np.empty((3, idx.shape[0]), dtype=COEF_DTYPE)
-        cluster = idx < kc
-        out[:, cluster] = self.cluster_coef[0][:, idx[cluster]]
-        out[:, ~cluster] = self.leaf_coef[:, idx[~cluster] - kc]
-        return out
-
     @property
     def kind(self):
         """Run of each link (k,) int64."""

@@ -291,20 +291,9 @@ class SubsurfaceSolver:
 
     def _staleness(self, links, motion, limit, idx=None):
         """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
-        (``links.staleness``). Like the oracle's budget, the allowance is
-        relative to the link's value or absolute against ``R_d total``: a
-        link whose value is small beside ``R_d total`` may lag by more, its
-        staleness scaled down by ``relative / max(relative, absolute R_d
-        total / value)``."""
+        (``links.staleness``)."""
         at = slice(None) if idx is None else idx
-        score = lk.staleness(self.geom, motion, links.recv[at], links.emit[at], links.epoch[at], self.material, limit)
-        hot = np.flatnonzero(score > limit)
-        if hot.size:
-            oracle, R = self.oracle, self.material.total_diffuse_reflectance
-            value = np.abs(links.values(hot if idx is None else idx[hot])).astype(np.float64)
-            ratio = np.min(oracle.absolute * R[:, None] / np.maximum(value, 1e-300), axis=0)
-            score[hot] *= oracle.relative / np.maximum(oracle.relative, ratio)
-        return score
+        return lk.staleness(self.geom, motion, links.recv[at], links.emit[at], links.epoch[at], self.material, limit)
 
     def _relink_stale(self, parts, stale, now):
         """Re-test the stale links only (at most ``update_budget`` of them,
