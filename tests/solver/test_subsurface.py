@@ -102,11 +102,9 @@ def test_incremental_relinks_only_stale_links_after_a_local_deformation():
     s = SubsurfaceSolver(v, f, m, mode="incremental")
     s.face_radiosity(E)
     full = s.stats["tested"]
-    corner = np.hypot(v[:, 0], v[:, 1]) < 12.0
     parts = []
     for k in range(1, 17):
-        w = v.copy()
-        w[corner, 2] += 0.25 * k * (12.0 - np.hypot(v[corner, 0], v[corner, 1])) / 12.0
+        w = _bump(v, 0.25 * k)
         s.update_geometry(w)
         B = s.face_radiosity(E)
         assert s.stats["tested"] < 0.5 * full
@@ -148,10 +146,8 @@ def test_incremental_sees_a_part_that_moves_away_and_back():
     E = np.ones((len(f), 3))
     s = SubsurfaceSolver(v, f, m, mode="incremental")
     B0 = s.face_radiosity(E)
-    corner = np.hypot(v[:, 0], v[:, 1]) < 12.0
     for height in (2.0, 0.0):
-        w = v.copy()
-        w[corner, 2] += height * (12.0 - np.hypot(v[corner, 0], v[corner, 1])) / 12.0
+        w = _bump(v, height)
         s.update_geometry(w)
         B = s.face_radiosity(E)
     # Judged against a geometry per node instead of per link, 1.2e-4 was left.
@@ -170,17 +166,25 @@ def test_incremental_history_stays_bounded(monkeypatch):
     E = np.ones((len(f), 3))
     s = SubsurfaceSolver(v, f, Material.preset("marble"), mode="incremental")
     s.face_radiosity(E)
-    corner = np.hypot(v[:, 0], v[:, 1]) < 12.0
     rows = []
     for k in range(1, 13):
-        w = v.copy()
-        w[corner, 2] += 0.2 * k * (12.0 - np.hypot(v[corner, 0], v[corner, 1])) / 12.0
+        w = _bump(v, 0.2 * k)
         s.update_geometry(w)
         B = s.face_radiosity(E)
         rows.append(s._history.rows)
         assert all(int(p.epoch[~p.dead].max(initial=0)) < s._history.rows for p in s._links)
         assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
     assert max(rows) == 3 and rows.count(3) > 1, rows
+
+
+def _bump(v, height):
+    """``v`` (a grid from the origin) with a cone of ``height`` mm and radius
+    12 mm raised at its corner."""
+    w = v.copy()
+    r = np.hypot(v[:, 0], v[:, 1])
+    corner = r < 12.0
+    w[corner, 2] += height * (12.0 - r[corner]) / 12.0
+    return w
 
 
 def _same_tree(solver, vertices, E):
