@@ -234,12 +234,13 @@ def refine(tree, geom, material, oracle, start=None):
     """
     is_leaf = tree.is_leaf
     nchild = np.diff(tree.child_ptr)
+    single = oracle_geometry(geom, oracle)
     r_cand, e_cand = (np.array([tree.root]), np.array([tree.root])) if start is None else start
     far, cub, near = [np.zeros((0, 2), dtype=np.int64)], [np.zeros(0, dtype=bool)], [np.zeros((0, 2), dtype=np.int64)]
     tested = 0
     while r_cand.size:
         tested += r_cand.size
-        bad_e, bad_r, cubature = link_badness(geom, is_leaf, r_cand, e_cand, material, oracle)
+        bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
         leaf_r, leaf_e = is_leaf[r_cand], is_leaf[e_cand]
         both = ~ok & leaf_r & leaf_e
@@ -266,8 +267,7 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
     budgets, which need no more (and it runs twice as fast)."""
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
-    if not isinstance(oracle, SolidAngleOracle):
-        geom = _Single(geom)
+    geom = oracle_geometry(geom, oracle)
 
     def block(lo, hi):
         bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = _link_badness(geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle)
@@ -282,6 +282,14 @@ class _Single:
     def __init__(self, geom):
         for name in ("centroid", "normal", "radius", "area", "flatness"):
             setattr(self, name, getattr(geom, name).astype(np.float32))
+
+
+def oracle_geometry(geom, oracle):
+    """``geom`` as ``link_badness`` reads it (single precision for the
+    default oracle), converted once for callers that test many rounds."""
+    if isinstance(oracle, SolidAngleOracle) or isinstance(geom, _Single):
+        return geom
+    return _Single(geom)
 
 
 def _open(tree, nchild, r, e, side):

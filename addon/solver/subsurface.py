@@ -241,7 +241,9 @@ class SubsurfaceSolver:
         )
 
     def _link(self):
-        """Refine and compute every coefficient (render and on-the-fly)."""
+        """Refine and compute every coefficient, from scratch; the history of
+        geometries starts again with the current one (none on the fly)."""
+        self._history = None if self.mode == "on-the-fly" else lk.History(self.geom, _HISTORY_ROWS)
         links, tested, t_refine = self._refine()
         seconds = self._coefficients(links)
         self._link_stats = self._stats([links], tested, t_refine, seconds, links.count, links.count)
@@ -271,13 +273,11 @@ class SubsurfaceSolver:
                 for p, i in zip(parts, sample, strict=True)
             )
             if hits > 0.6 * sum(i.size for i in sample):
-                self._history = lk.History(self.geom, _HISTORY_ROWS)
                 return self._link()
         score = [self._staleness(p, motion, limit) for p in parts]
         stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
         if self.update_budget is None and n_stale > 0.5 * n_live:
-            self._history = lk.History(self.geom, _HISTORY_ROWS)
             return self._link()
         if self.update_budget is not None:
             stale = _budget(stale, score, int(self.update_budget))
@@ -305,13 +305,14 @@ class SubsurfaceSolver:
         more than needed) until the next full re-link."""
         t0 = time.perf_counter()
         is_leaf = self.tree.is_leaf
+        single = lk.oracle_geometry(self.geom, self.oracle)
         restart, switch, switch_cubature, tested = [], [], [], 0
         for p, redo in zip(parts, stale, strict=True):
             kind = p.kind
             idx = np.flatnonzero(redo & (kind < 4))  # near links stay near
             r, e = p.recv[idx], p.emit[idx]
             tested += idx.size
-            bad_e, bad_r, cubature = lk.link_badness(self.geom, is_leaf, r, e, self.material, self.oracle)
+            bad_e, bad_r, cubature = lk.link_badness(single, is_leaf, r, e, self.material, self.oracle)
             ok = (bad_e <= 1.0) & (bad_r <= 1.0)
             same = ok & (cubature == (kind[idx] % 2 == 1))
             restart.append(np.stack([r[~ok], e[~ok]], axis=1))
@@ -376,7 +377,6 @@ class SubsurfaceSolver:
         parts = self._links
         if self.mode == "on-the-fly" or parts is None or (self._moved and self.mode == "render"):
             parts = self._link()
-            self._history = None if self.mode == "on-the-fly" else lk.History(self.geom, _HISTORY_ROWS)
         elif self._moved:
             parts = self._relink(parts)
         self._moved = False
