@@ -3,7 +3,12 @@ area-weighted averages, gathered over links at receiver nodes, pushed down to
 the leaves (with the far links' first-order terms), on arrays in tree order.
 """
 
+import itertools
+
 import numpy as np
+
+# Links per chunk of the sorted gather, divided by the coefficients per link.
+_CHUNK = 1 << 16
 
 
 def pull_up(tree, geom, E):
@@ -32,14 +37,24 @@ def gather(recv, emit, rows, E_channels, out, starts=None):
     if recv.size == 0:
         return out
     n, c = out.shape[0], rows.shape[0]
-    heads = None if starts is None else recv[starts]
-    for ch in range(3):
-        vals = rows[:, ch, :] * np.take(E_channels[ch], emit)
-        if starts is None:
-            for j in range(c):
-                out[:, j, ch] += np.bincount(recv, weights=vals[j], minlength=n)
-        else:
-            out[heads, :, ch] += np.add.reduceat(vals, starts, axis=1).T
+    if starts is None:
+        vals = np.take(E_channels, emit, axis=1)
+        vals = np.multiply(vals, rows[0], out=vals)[None] if c == 1 else rows * vals[None]
+        for j in range(c):
+            for ch in range(3):
+                out[:, j, ch] += np.bincount(recv, weights=vals[j, ch], minlength=n)
+        return out
+    # In chunks of whole receivers that keep the products in cache, with one
+    # take for the three channels and one reduceat for all rows.
+    cut = np.searchsorted(starts, np.arange(0, recv.size, _CHUNK // c))
+    cut = np.unique(np.r_[cut, starts.size])
+    ends = np.r_[starts, recv.size]
+    for a, b in itertools.pairwise(cut):
+        lo, hi = ends[a], ends[b]
+        vals = np.take(E_channels, emit[lo:hi], axis=1)
+        vals = np.multiply(vals, rows[0, :, lo:hi], out=vals)[None] if c == 1 else rows[:, :, lo:hi] * vals[None]
+        sums = np.add.reduceat(vals.reshape(c * 3, -1), starts[a:b] - lo, axis=1)
+        out[recv[starts[a:b]]] += sums.reshape(c, 3, -1).transpose(2, 0, 1)
     return out
 
 

@@ -32,6 +32,26 @@ def test_links_cover_every_pair_of_leaves_once(tolerance):
     assert near.shape[0] < tree.n_leaves**2 / 4  # and the hierarchy did link far pairs coarsely
 
 
+@pytest.mark.parametrize("c", [1, 7])
+def test_gather_sums_each_receivers_links(monkeypatch, c):
+    """Both gathers (sorted by receiver, in chunks smaller than a receiver's
+    run; and unsorted) against a dense sum over a random link set."""
+    import addon.solver.evaluate as ev
+
+    monkeypatch.setattr(ev, "_CHUNK", 7 * c)
+    rng = np.random.default_rng(3)
+    n, k = 40, 900
+    recv, emit = np.sort(rng.integers(0, n, k)), rng.integers(0, n, k)
+    rows = rng.random((c, 3, k)).astype(np.float32)
+    E = rng.random((3, n)).astype(np.float32)
+    dense = np.zeros((n, c, 3))
+    np.add.at(dense, recv, (rows * E[:, emit]).transpose(2, 0, 1))
+    starts = np.flatnonzero(np.r_[True, recv[1:] != recv[:-1]])
+    for s in (starts, None):
+        out = gather(recv, emit, rows, E, np.zeros((n, c, 3)), s)
+        np.testing.assert_allclose(out, dense, rtol=1e-5)
+
+
 def test_pull_up_is_the_area_weighted_average():
     v, f = grid(6)
     tree = build_cluster_tree(v, f)
