@@ -593,22 +593,27 @@ class History:
     the update recomputes the oldest links, so that their row goes.
 
     ``data`` (7, capacity, n) float32: centroid x, y, z, normal x, y, z and
-    radius, one component per plane.
+    radius, one component per plane; ``corners`` (9, capacity, L) float32:
+    each leaf triangle's vertices (tree order), for the near links
+    (``relative_staleness``).
     """
 
-    def __init__(self, geom, capacity=16):
+    def __init__(self, geom, corners, capacity=16):
         self.data = np.empty((7, capacity, geom.centroid.shape[0]), dtype=np.float32)
+        self.corners = np.empty((9, capacity, corners.shape[0]), dtype=np.float32)
         self.rows = 0
-        self.push(geom)
+        self.push(geom, corners)
 
     @property
     def full(self):
         return self.rows >= self.data.shape[1] - 1
 
-    def push(self, geom):
-        """Add the current geometry; returns its row (the new epoch)."""
+    def push(self, geom, corners):
+        """Add the current geometry (``corners`` (L, 3, 3): the leaf
+        triangles in tree order); returns its row (the new epoch)."""
         h = self.rows
         self.data[:, h] = components(geom)
+        self.corners[:, h] = corners.reshape(-1, 9).T
         self.rows += 1
         return h
 
@@ -625,6 +630,7 @@ class History:
             # Dead links' rows may be gone: they take row 0 (and count for nothing).
             p.epoch = np.where(p.dead, 0, renumber[p.epoch]).astype(np.uint8)
         self.data[:, : keep.size] = self.data[:, keep]
+        self.corners[:, : keep.size] = self.corners[:, keep]
         self.rows = keep.size
 
     def motion(self, geom, material):
@@ -667,6 +673,64 @@ def staleness(geom, motion, r, e, epoch, material, limit):
     close = np.flatnonzero(bound > limit)
     if close.size:
         out[idx[close]] = _log_derivative(geom, np.take(ri, close), np.take(ei, close), material) * m[close]
+    return out
+
+
+def relative_staleness(geom, corners, history, r, e, epoch, material, near):
+    """Like ``staleness``, for links with one coefficient (leaf receivers,
+    which take no gradients), but from how the two ends moved relative to
+    each other, since a rigid motion of both leaves such a coefficient as it
+    was. The relative motion, mm, is the change since the link's epoch of the
+    ends' distance and radii, and of the poles relative to the other end
+    (the normals against the centroid offset and against each other). For
+    ``near`` links (k,) bool, whose leaf emitter is integrated over its
+    triangle, it adds the change of the emitter's corners' distances and
+    heights from the receiver and of its edges, so that a triangle's own
+    shear, or a turn in its plane, counts. ``corners`` (L, 3, 3): the leaf
+    triangles now, in tree order."""
+    n = history.data.shape[2]
+    row = epoch.astype(np.int64) * n
+    now, then = components(geom).astype(np.float32), history.data.reshape(7, -1)
+    ends = []
+    for x in (r, e):
+        at = row + x
+        ends.append([[np.take(now[i], x) for i in range(7)], [np.take(then[i], at) for i in range(7)]])
+    invariants = []
+    for a, b in zip(*ends, strict=True):
+        d = [a[i] - b[i] for i in range(3)]
+        invariants.append([_dot(d, d) ** 0.5, _dot(a[3:6], d), _dot(b[3:6], d), _dot(a[3:6], b[3:6]), a[6], b[6]])
+    (d1, Nd1, nd1, Nn1, r1, e1), (d0, Nd0, nd0, Nn0, r0, e0) = invariants
+    z = np.float32(material.z_v.max())
+    scale = np.maximum(d1, r1 + e1 + np.float32(material.z_r.min()))
+    m = np.abs(d1 - d0) + np.abs(r1 - r0) + np.abs(e1 - e0)
+    m += z * ((np.abs(Nd1 - Nd0) + np.abs(nd1 - nd0)) / scale + np.abs(Nn1 - Nn0))
+    k = np.flatnonzero(near)
+    if k.size:
+        receiver = [[c[k] for c in end] for end in ends[0]]
+        m[k] += _corner_change(corners, history, e[k], epoch[k].astype(np.int64), receiver)
+    return (3.0 / scale + np.float32(material.sigma_tr.max())) * m
+
+
+def _dot(a, b):
+    """Sum over three components (lists of (k,) arrays)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _corner_change(corners, history, e, row, receiver):
+    """Largest change (k,), mm, of near links' emitter corners' distances and
+    heights (along the receiver's normal) from the receiver's centroid, and
+    of the emitter's edges; ``receiver``: its components now and then."""
+    L = history.corners.shape[2]
+    flat = history.corners.reshape(9, -1)
+    now = corners.reshape(-1, 9).T.astype(np.float32)
+    shapes = []
+    for src, at, c in ((now, e, receiver[0]), (flat, row * L + e, receiver[1])):
+        u = [[np.take(src[3 * j + i], at) - c[i] for i in range(3)] for j in range(3)]
+        edges = [[u[(j + 1) % 3][i] - u[j][i] for i in range(3)] for j in range(3)]
+        shapes.append([_dot(w, w) ** 0.5 for w in u + edges] + [_dot(c[3:6], w) for w in u])
+    out = np.zeros(e.shape[0], dtype=np.float32)
+    for x1, x0 in zip(*shapes, strict=True):
+        np.maximum(out, np.abs(x1 - x0), out=out)
     return out
 
 

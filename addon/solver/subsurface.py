@@ -243,7 +243,7 @@ class SubsurfaceSolver:
     def _link(self):
         """Refine and compute every coefficient, from scratch; the history of
         geometries starts again with the current one (none on the fly)."""
-        self._history = None if self.mode == "on-the-fly" else lk.History(self.geom, _HISTORY_ROWS)
+        self._history = None if self.mode == "on-the-fly" else lk.History(self.geom, self._corners(), _HISTORY_ROWS)
         links, tested, t_refine = self._refine()
         seconds = self._coefficients(links)
         self._link_stats = self._stats([links], tested, t_refine, seconds, links.count, links.count)
@@ -284,16 +284,30 @@ class SubsurfaceSolver:
         if history.full:
             # The oldest links are recomputed whatever the budget, and their row goes.
             stale = [m | (~p.dead & (p.epoch == 0)) for m, p in zip(stale, parts, strict=True)]
-        now = history.push(self.geom)
+        now = history.push(self.geom, self._corners())
         parts = self._relink_stale(parts, stale, now)
         history.compact(parts)
         return parts
 
     def _staleness(self, links, motion, limit, idx=None):
-        """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
-        (``links.staleness``)."""
+        """Staleness (k,) of ``links``, or of the links ``idx`` (k,): from
+        each end's motion (``links.staleness``), and for links with one
+        coefficient that this finds stale, from the ends' motion relative to
+        each other (``links.relative_staleness``)."""
         at = slice(None) if idx is None else idx
-        return lk.staleness(self.geom, motion, links.recv[at], links.emit[at], links.epoch[at], self.material, limit)
+        r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
+        score = lk.staleness(self.geom, motion, r, e, epoch, self.material, limit)
+        kind = links.kind[at]
+        k = np.flatnonzero((score > limit) & (kind >= 2))
+        if k.size:
+            near = kind[k] == 4
+            args = (self._corners(), self._history, r[k], e[k], epoch[k], self.material, near)
+            score[k] = lk.relative_staleness(self.geom, *args)
+        return score
+
+    def _corners(self):
+        """The leaf triangles (L, 3, 3), mm, in tree order."""
+        return self._triangles_mm[self.tree.order]
 
     def _relink_stale(self, parts, stale, now):
         """Re-test the stale links only (at most ``update_budget`` of them,

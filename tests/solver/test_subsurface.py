@@ -137,6 +137,40 @@ def test_incremental_stays_with_a_pose_that_keeps_bending():
     assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
 
 
+def test_incremental_keeps_links_within_a_part_that_moves_rigidly():
+    """One of two balls turns and shifts as a rigid body: the links with one
+    coefficient (leaf receivers) inside it keep theirs, since their ends did
+    not move relative to each other, and the answer is that of a
+    from-scratch solve."""
+    v, f = ball(3, radius=10.0)
+    v = np.concatenate([v, v + [24.0, 0.0, 0.0]])
+    f = np.concatenate([f, f + len(v) // 2])
+    m = Material.preset("marble")
+    E = sun(v, f)
+    s = SubsurfaceSolver(v, f, m, mode="incremental")
+    s.face_radiosity(E)
+    second = np.arange(len(v)) >= len(v) // 2
+    c, a = np.array([24.0, 0.0, 0.0]), 0.4
+    R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    w = v.copy()
+    w[second] = (v[second] - c) @ R.T + c + [3.0, 1.0, -2.0]
+    s.update_geometry(w)
+    B = s.face_radiosity(E)
+    (links,) = s._links[:1]
+    inside = np.zeros(s.tree.n_nodes, dtype=bool)
+    moved = np.flatnonzero(second[f].all(axis=1))
+    slot = np.empty_like(s.tree.order)
+    slot[s.tree.order] = np.arange(s.tree.n_leaves)
+    inside[slot[moved]] = True
+    kept = ~links.dead & inside[links.recv] & inside[links.emit] & (links.kind >= 2)
+    assert kept.sum() > 0.2 * links.count
+    # Not linked again from scratch (half the mesh moved), and those links
+    # kept their first coefficients.
+    assert s._history.rows == 2 and s.stats["recomputed"] < 0.5 * s.stats["links"]
+    assert np.all(links.epoch[kept] == 0)
+    assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
+
+
 def test_incremental_sees_a_part_that_moves_away_and_back():
     """A part bends, then returns to rest: links recomputed while it was bent
     are judged against the geometry they were computed at, so at rest the
