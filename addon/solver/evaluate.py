@@ -60,25 +60,29 @@ def gather(recv, emit, rows, E_channels, out, starts=None):
 
 def push_down(tree, geom, acc, leaf_normal):
     """Radiosity at every leaf (L, 3) from the far-link sums at nodes
-    ``acc`` (n, 7, 3) (value, position gradient, normal gradient).
+    ``acc`` (n, 7, 3) (value, position gradient, normal gradient), of which
+    only the internal nodes' are read (leaves receive their own links
+    directly).
 
-    A leaf at x with normal N receives, from each ancestor a (itself
-    included), ``v_a + g_a.(x - x_a) + h_a.(N - N_a)``; the terms that depend
-    on the ancestor only are summed down the tree, one depth at a time.
+    A leaf at x with normal N receives, from each ancestor a,
+    ``v_a + g_a.(x - x_a) + h_a.(N - N_a)``; the terms that depend on the
+    ancestor only are summed down the tree, one depth at a time.
     """
-    L = tree.n_leaves
-    x_a, N_a = geom.centroid, geom.normal
-    const = acc[:, 0] - np.einsum("njc,nj->nc", acc[:, 1:4], x_a) - np.einsum("njc,nj->nc", acc[:, 4:7], N_a)
-    parts = np.concatenate([const[:, None, :], acc[:, 1:7]], axis=1).reshape(acc.shape[0], -1)
+    L, n = tree.n_leaves, acc.shape[0]
+    if n == L:
+        return np.zeros((L, 3))
+    inner = acc[L:]
+    xN = np.concatenate([geom.centroid[L:], geom.normal[L:]], axis=1)
+    const = inner[:, 0] - np.einsum("njc,nj->nc", inner[:, 1:7], xN)
+    parts = np.concatenate([const[:, None, :], inner[:, 1:7]], axis=1).reshape(n - L, -1)
     # Top-down: each node adds its parent's running sum. Internal nodes are
     # numbered after the leaves by decreasing depth, so each depth is a slice.
     minus_depth = -tree.depth[L:]
     below_root = -np.arange(1, 1 - minus_depth.min(initial=0))
-    starts = L + np.searchsorted(minus_depth, below_root, side="left")
-    stops = L + np.searchsorted(minus_depth, below_root, side="right")
+    starts = np.searchsorted(minus_depth, below_root, side="left")
+    stops = np.searchsorted(minus_depth, below_root, side="right")
     for lo, hi in zip(starts, stops, strict=True):
-        parts[lo:hi] += parts[tree.parent[lo:hi]]
-    parts[:L] += parts[tree.parent[:L]]
-    leaf_sum = parts[:L].reshape(L, 7, 3)
-    x, N = geom.centroid[:L], leaf_normal
-    return leaf_sum[:, 0] + np.einsum("ljc,lj->lc", leaf_sum[:, 1:4], x) + np.einsum("ljc,lj->lc", leaf_sum[:, 4:7], N)
+        parts[lo:hi] += parts[tree.parent[L + lo : L + hi] - L]
+    leaf_sum = parts[tree.parent[:L] - L].reshape(L, 7, 3)
+    xN_leaf = np.concatenate([geom.centroid[:L], leaf_normal], axis=1)
+    return leaf_sum[:, 0] + np.einsum("ljc,lj->lc", leaf_sum[:, 1:7], xN_leaf)

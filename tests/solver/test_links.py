@@ -20,14 +20,18 @@ def test_links_cover_every_pair_of_leaves_once(tolerance):
     g = node_geometry(tree, v[f])
     m = Material.preset("marble")
     far, _, near, _ = lk.refine(tree, g, m, lk.Oracle.from_tolerance(tolerance))
-    coef = np.zeros((7, 3, far.shape[0]))
-    coef[0] = g.area[far[:, 1]]
     n, L = tree.n_nodes, tree.n_leaves
     ones = np.ones((3, n))
-    acc = gather(far[:, 0], far[:, 1], coef, ones, np.zeros((n, 7, 3)))
+    # As the solver gathers: cluster receivers with gradients (here zero),
+    # leaf receivers (far and near) the value only.
+    cluster = far[far[:, 0] >= L]
+    coef = np.zeros((7, 3, cluster.shape[0]))
+    coef[0] = g.area[cluster[:, 1]]
+    acc = gather(cluster[:, 0], cluster[:, 1], coef, ones, np.zeros((n, 7, 3)))
     B = push_down(tree, g, acc, g.normal[:L])
-    near_rows = (g.area[near[:, 1], None] * np.ones(3)).T[None]
-    B += gather(near[:, 0], near[:, 1], near_rows, ones, np.zeros((L, 1, 3)))[:, 0]
+    leaf = np.concatenate([far[far[:, 0] < L], near])
+    leaf_rows = (g.area[leaf[:, 1], None] * np.ones(3)).T[None]
+    B += gather(leaf[:, 0], leaf[:, 1], leaf_rows, ones, np.zeros((L, 1, 3)))[:, 0]
     np.testing.assert_allclose(B, g.area[tree.root], rtol=1e-12)
     assert near.shape[0] < tree.n_leaves**2 / 4  # and the hierarchy did link far pairs coarsely
 
