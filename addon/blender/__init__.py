@@ -4,7 +4,7 @@ unregister in reverse; errors during registration propagate."""
 
 import bpy
 
-from . import handlers, material, operators, props, ui
+from . import handlers, material, operators, props, sync, ui
 from .runtime import RUNTIME
 
 _MODULES = (props, material, operators, ui, handlers)
@@ -16,12 +16,15 @@ def register():
             bpy.utils.register_class(cls)
     props.register()
     handlers.register_handlers()
+    RUNTIME.interactive = not bpy.app.background
 
 
 def unregister():
     handlers.unregister_handlers()
+    if bpy.app.timers.is_registered(sync.poll):
+        bpy.app.timers.unregister(sync.poll)
     props.unregister()
     for module in reversed(_MODULES):
         for cls in reversed(module.classes):
             bpy.utils.unregister_class(cls)
-    RUNTIME.reset()
+    RUNTIME.shutdown()

@@ -9,6 +9,7 @@ viewport's.
 """
 
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,6 +53,12 @@ class ObjectState:
         The solver's figures from the last solve, plus this glue's timings.
     message : str
         Why the last update failed or was skipped ("" when it worked).
+    job : concurrent.futures.Future or None
+        The background solve in flight (``sync.poll`` finishes it).
+    job_inputs : object
+        What that solve was given (``sync._Job``).
+    pending : bool
+        An update came while the solve was in flight: look again after it.
     """
 
     name: str = ""
@@ -70,6 +77,9 @@ class ObjectState:
     solves: int = 0
     stats: dict = field(default_factory=dict)
     message: str = ""
+    job: object = None
+    job_inputs: object = None
+    pending: bool = False
 
 
 class Runtime:
@@ -89,13 +99,38 @@ class Runtime:
         The last error outside any one object.
     environment_cache : dict
         SH coefficients of environment images, by image.
+    background : bool or None
+        Whether viewport solves run in a worker thread; None: in interactive
+        sessions, not in background mode (``bpy.app.background``, set by the
+        glue as ``interactive``).
     """
 
     def __init__(self):
+        self.background = None
+        self.interactive = False
+        self._executor = None
         self.reset()
 
+    def solves_in_background(self):
+        return self.interactive if self.background is None else self.background
+
+    def submit(self, fn, *args):
+        """Run ``fn(*args)`` on the one worker thread; returns its future."""
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="waxwork")
+        return self._executor.submit(fn, *args)
+
+    def shutdown(self):
+        """Forget everything, and let the worker end once its solve is done
+        (unregister)."""
+        self.reset()
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+
     def reset(self):
-        """Forget everything (file load, tests, unregister)."""
+        """Forget everything (file load, tests, unregister); results of
+        solves still in flight go unused."""
         self.objects = {}
         self.busy = False
         self.counters = Counter()

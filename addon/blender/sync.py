@@ -20,6 +20,8 @@ Irradiance is gathered in world space.
 
 import time
 import traceback
+from concurrent.futures import wait
+from dataclasses import dataclass
 
 import bpy
 import numpy as np
@@ -30,6 +32,12 @@ from . import lights as scene_lights
 from . import mesh_io, props
 from .runtime import RUNTIME
 
+# Events whose viewport solves run in a background thread in an interactive
+# session (``Runtime.solves_in_background``), so that posing and playback do
+# not wait for them; "Update now" and renders solve at once.
+BACKGROUND_EVENTS = ("depsgraph_update", "frame_change", "catch_up")
+# Seconds between looks at background solves.
+POLL_SECONDS = 0.05
 EDIT_MODE_MESSAGE = "In Edit Mode: colours are kept and update when you leave Edit Mode"
 # Updates of these datablock types may change a solve's inputs; updates of
 # other objects (cameras, unrelated meshes) cannot.
@@ -138,8 +146,10 @@ def sync(scene, depsgraph, event, force=()):
             RUNTIME.counters["skip:no_relevant_change"] += 1
             return
         shared = _Scene(depsgraph)
+        asynchronous = RUNTIME.solves_in_background() and depsgraph.mode == "VIEWPORT" and event in BACKGROUND_EVENTS
         for ob_eval in translucent_objects(depsgraph):
-            update_object(scene, ob_eval, shared, ob_eval.original.session_uid in force)
+            uid = ob_eval.original.session_uid
+            update_object(scene, ob_eval, shared, uid in force, asynchronous and uid not in force)
         RUNTIME.prune({ob.session_uid for ob in bpy.data.objects if ob.type == "MESH" and ob.waxwork.enabled})
         RUNTIME.message = ""
     except Exception as exc:  # never into Blender's event loop
@@ -150,20 +160,36 @@ def sync(scene, depsgraph, event, force=()):
         RUNTIME.busy = False
 
 
-def update_object(scene, ob_eval, shared, force=False):
-    """Update one evaluated object; problems go to its state's message."""
+def update_object(scene, ob_eval, shared, force=False, asynchronous=False):
+    """Update one evaluated object, in a background thread if
+    ``asynchronous`` (``poll`` finishes it); problems go to its state's
+    message."""
     ob = ob_eval.original
     state = RUNTIME.state(ob.session_uid, shared.depsgraph.mode)
     state.name = ob.name
-    try:
-        if ob.mode == "EDIT":
-            state.message = EDIT_MODE_MESSAGE
-            RUNTIME.counters["skip:edit_mode"] += 1
-            return
-        if force:
-            state.solver = None
-        if _update(scene, ob, ob_eval, state, shared):
+    if ob.mode == "EDIT":
+        state.message = EDIT_MODE_MESSAGE
+        RUNTIME.counters["skip:edit_mode"] += 1
+        return
+    if force:
+        if state.job is not None:
+            # Its result is about to be replaced: let it end, unused.
+            wait([state.job])
+            state.job = state.job_inputs = None
+        state.solver = None
+
+    def step():
+        if _update(scene, ob, ob_eval, state, shared, asynchronous):
             state.message = ""
+
+    _guarded(ob, state, step)
+
+
+def _guarded(ob, state, step):
+    """Run ``step()``; an exception becomes ``state``'s message (the previous
+    colours stay), never Blender's."""
+    try:
+        step()
     except (SolveError, ValueError, TypeError) as exc:
         RUNTIME.counters["errors"] += 1
         state.message = f"{ob.name}: {exc}; previous colours kept"
@@ -173,8 +199,9 @@ def update_object(scene, ob_eval, shared, force=False):
         traceback.print_exc()
 
 
-def _update(scene, ob, ob_eval, state, shared):
-    """The steps of one update; returns whether it solved or wrote."""
+def _update(scene, ob, ob_eval, state, shared, asynchronous=False):
+    """The steps of one update; returns whether it solved or wrote (or,
+    ``asynchronous``, started a background solve)."""
     t0 = time.perf_counter()
     mesh = ob_eval.data
     if not isinstance(mesh, bpy.types.Mesh):
@@ -214,63 +241,170 @@ def _update(scene, ob, ob_eval, state, shared):
             return True
         RUNTIME.counters["skip:unchanged"] += 1
         return False
+    if state.job is not None:
+        # A background solve of this object runs: look again when it ends.
+        state.pending = True
+        RUNTIME.counters["skip:solving"] += 1
+        return False
     faces = state.faces
     if topology_changed:
         faces = mesh_io.read_triangles(mesh)
         if len(faces) == 0:
             raise SolveError("the mesh has no faces")
-    solver_vertices = positions.astype(np.float64) @ stretch.T
-    t1 = time.perf_counter()
-    solver = state.solver
+    build = None
     if rebuild:
         # Automatic: a subdivided mesh's faces are clustered by cage polygon first.
         groups = None
         if settings.hierarchy == "AUTO":
             groups = mesh_io.cage_groups(ob, mesh, shared.depsgraph.mode == "RENDER")
-        solver = SubsurfaceSolver(
-            solver_vertices,
-            faces,
-            material,
+        build = dict(
             mm_per_unit=mm_per_unit,
             tolerance=settings.tolerance,
             mode=props.MODES[settings.mode],
             hierarchy=props.HIERARCHIES[settings.hierarchy],
             face_groups=groups,
         )
+    job = _Job(
+        solver=None if rebuild else state.solver,
+        build=build,
+        regeometry=regeometry,
+        material=material if rebuild or rematerial else None,
+        positions=positions.copy(),
+        faces=faces,
+        stretch=stretch,
+        matrix=matrix,
+        lights=shared.lights,
+        environment=environment,
+        shadow_resolution=shadow_resolution,
+        record=dict(
+            counts=counts,
+            corner_verts=corner_verts.copy(),
+            faces=faces,
+            positions=positions.copy(),
+            matrix=matrix,
+            solver_key=solver_key,
+            material=material,
+            irradiance_key=irradiance_key,
+        ),
+        ms_read=1000.0 * (time.perf_counter() - t0),
+    )
+    if asynchronous:
+        state.job = RUNTIME.submit(_solve, job)
+        state.job_inputs = job
+        if not bpy.app.timers.is_registered(poll):
+            bpy.app.timers.register(poll, first_interval=POLL_SECONDS)
+        return True
+    _finish(ob, state, job, _solve(job))
+    return True
+
+
+@dataclass
+class _Job:
+    """Everything one solve needs, read from Blender beforehand (plain
+    arrays and numbers: a background thread runs it), and the inputs to
+    record once it is done (``record``)."""
+
+    solver: object
+    build: dict | None
+    regeometry: bool
+    material: object
+    positions: np.ndarray
+    faces: np.ndarray
+    stretch: np.ndarray
+    matrix: np.ndarray
+    lights: list
+    environment: object
+    shadow_resolution: int
+    record: dict
+    ms_read: float
+
+
+def _solve(job):
+    """Run ``job`` (numpy only, no bpy: it may run in a worker thread);
+    returns the solver, B (V, 3) float32 and timings (ms)."""
+    t1 = time.perf_counter()
+    solver_vertices = job.positions.astype(np.float64) @ job.stretch.T
+    solver = job.solver
+    if job.build is not None:
+        solver = SubsurfaceSolver(solver_vertices, job.faces, job.material, **job.build)
     else:
-        if regeometry:
+        if job.regeometry:
             solver.update_geometry(solver_vertices)
-        if rematerial:
-            solver.set_material(material)
+        if job.material is not None:
+            solver.set_material(job.material)
     t2 = time.perf_counter()
-    world_vertices = positions.astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
-    world_faces = faces if np.linalg.det(matrix[:3, :3]) > 0 else faces[:, ::-1]
-    E = face_irradiance(world_vertices, world_faces, shared.lights, environment, material.eta, shadow_resolution)
+    m = job.matrix
+    world_vertices = job.positions.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    world_faces = job.faces if np.linalg.det(m[:3, :3]) > 0 else job.faces[:, ::-1]
+    eta = job.record["material"].eta
+    E = face_irradiance(world_vertices, world_faces, job.lights, job.environment, eta, job.shadow_resolution)
     t3 = time.perf_counter()
     B = solver.vertex_radiosity(E)
     t4 = time.perf_counter()
     if not np.all(np.isfinite(B)):
         raise SolveError("the solver returned values that are not finite")
-    state.counts, state.corner_verts, state.faces = counts, corner_verts.copy(), faces
-    state.positions = positions.copy()
-    state.matrix = matrix
-    state.solver, state.solver_key, state.material = solver, solver_key, material
-    state.irradiance_key = irradiance_key
-    state.B = B.astype(np.float32)
+    times = dict(ms_solve=1000.0 * ((t2 - t1) + (t4 - t3)), ms_irradiance=1000.0 * (t3 - t2))
+    return solver, B.astype(np.float32), times
+
+
+def _finish(ob, state, job, result):
+    """Record a finished ``job``'s inputs and ``result`` in ``state`` and
+    write the colours."""
+    t4 = time.perf_counter()
+    solver, B, times = result
+    for name, value in job.record.items():
+        setattr(state, name, value)
+    state.solver, state.B = solver, B
     state.solves += 1
     RUNTIME.counters["solves"] += 1
-    _write(ob, state)
-    t5 = time.perf_counter()
+    state.message = ""
+    if ob.mode == "EDIT":
+        state.needs_write = True
+    else:
+        _write(ob, state)
+        state.needs_write = False
     state.stats = dict(solver.stats)
     state.stats.update(
-        triangles=len(faces),
-        ms_solve=1000.0 * ((t2 - t1) + (t4 - t3)),
-        ms_irradiance=1000.0 * (t3 - t2),
-        ms_overhead=1000.0 * ((t1 - t0) + (t5 - t4)),
+        times,
+        triangles=len(job.faces),
+        ms_overhead=job.ms_read + 1000.0 * (time.perf_counter() - t4),
         mode=solver.mode,
     )
-    state.needs_write = False
-    return True
+
+
+def poll():
+    """Timer: finish the background solves that are done (write their
+    colours, in the main thread), and look again at objects that changed
+    meanwhile; runs again while any solve is in flight."""
+    if RUNTIME.busy:
+        return POLL_SECONDS
+    again = False
+    for (uid, _), state in list(RUNTIME.objects.items()):
+        future = state.job
+        if future is None or not future.done():
+            continue
+        job, state.job, state.job_inputs = state.job_inputs, None, None
+        again |= state.pending
+        state.pending = False
+        ob = next((o for o in bpy.data.objects if o.session_uid == uid), None)
+        if ob is None or ob.type != "MESH" or not ob.waxwork.enabled:
+            continue
+        RUNTIME.busy = True
+        try:
+            _guarded(ob, state, lambda: _finish(ob, state, job, future.result()))  # noqa: B023 (called at once)
+        finally:
+            RUNTIME.busy = False
+    if again:
+        # A timer's context has no editor; the scene's first view layer is the
+        # one a window without one shows.
+        scene = bpy.context.scene
+        view_layer = bpy.context.view_layer or scene.view_layers[0]
+        sync(scene, view_layer.depsgraph, "catch_up")
+    for window in getattr(bpy.context.window_manager, "windows", ()):
+        for area in window.screen.areas:
+            if area.type == "PROPERTIES":
+                area.tag_redraw()
+    return POLL_SECONDS if any(state.job is not None for state in RUNTIME.objects.values()) else None
 
 
 def _write(ob, state):

@@ -44,6 +44,8 @@ class MATERIAL_PT_waxwork(WaxworkPanel, bpy.types.Panel):
         sub.prop(settings, "sigma_a")
         col.prop(settings, "eta")
         state = RUNTIME.find(ob.session_uid)
+        if state is not None and state.job is not None:
+            layout.label(text="Solving in the background...", icon="TIME")
         message = (state.message if state else "") or RUNTIME.message
         if message:
             box = layout.box()

@@ -297,10 +297,11 @@ class SubsurfaceSolver:
         at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
         score = lk.staleness(self.geom, motion, r, e, epoch, self.material, limit)
-        kind = links.kind[at]
-        k = np.flatnonzero((score > limit) & (kind >= 2))
+        k = np.flatnonzero(score > limit)
+        where = k if idx is None else idx[k]
+        k = k[where >= links.bounds[2]]
         if k.size:
-            near = kind[k] == 4
+            near = (k if idx is None else idx[k]) >= links.bounds[4]
             args = (self._corners(), self._history, r[k], e[k], epoch[k], self.material, near)
             score[k] = lk.relative_staleness(self.geom, *args)
         return score

@@ -1,0 +1,134 @@
+"""Background solves (interactive sessions): a viewport update starts the
+solve in a worker thread and returns; ``sync.poll`` (a timer in Blender)
+writes the colours when it is done. These tests switch it on in the bpy
+module, where it is off (``bpy.app.background``), and call ``poll`` in place
+of the timer."""
+
+from concurrent.futures import wait
+
+import bpy
+import numpy as np
+import pytest
+
+import addon
+from addon.blender import sync
+from addon.blender.runtime import RUNTIME
+
+from . import scenes
+
+
+@pytest.fixture
+def ball(monkeypatch):
+    """A rigged translucent sphere under a point light, in render mode (a
+    pose's links do not depend on the poses before), first solved at once;
+    then viewport solves go to the background."""
+    ob = scenes.sphere("A")
+    arm = scenes.rig(ob)
+    scenes.light("POINT", (0.0, -0.1, 0.3), 20.0, name="Key")
+    scenes.make_translucent(ob, preset="marble")
+    ob.waxwork.mode = "RENDER"
+    scenes.update()
+    monkeypatch.setattr(RUNTIME, "background", True)
+    return ob, arm
+
+
+def _finish(ob):
+    """Wait for ``ob``'s background solve and run the timer once."""
+    state = RUNTIME.find(ob.session_uid)
+    wait([state.job])
+    return sync.poll()
+
+
+def _solved_at_once(ob, arm, angle):
+    """``ob``'s colours at pose ``angle`` solved in this thread, then the
+    rest pose again, also solved at once."""
+    RUNTIME.background = False
+    scenes.pose(arm, angle)
+    scenes.update()
+    colours = scenes.radiance(ob).copy()
+    scenes.pose(arm, 0.0)
+    scenes.update()
+    RUNTIME.background = True
+    return colours
+
+
+def test_a_pose_is_solved_in_the_background_and_written_when_done(ball):
+    ob, arm = ball
+    expected = _solved_at_once(ob, arm, 0.8)
+    solves = RUNTIME.solves(ob.session_uid)
+    before = scenes.radiance(ob).copy()
+    scenes.pose(arm, 0.8)
+    scenes.update()
+    state = RUNTIME.find(ob.session_uid)
+    assert state.job is not None and RUNTIME.solves(ob.session_uid) == solves
+    assert np.array_equal(scenes.radiance(ob), before), "nothing written before the solve ends"
+    assert _finish(ob) is None, "the timer stops when no solve is in flight"
+    assert state.job is None and RUNTIME.solves(ob.session_uid) == solves + 1 and state.message == ""
+    after = scenes.radiance(ob)
+    assert np.abs(after - before).max() > 1e-3
+    np.testing.assert_array_equal(after, expected)
+
+
+def test_updates_during_a_background_solve_make_one_more_solve(ball):
+    """Poses that come while a solve is in flight wait for it; then only the
+    last one is solved."""
+    ob, arm = ball
+    expected = _solved_at_once(ob, arm, 1.2)
+    solves = RUNTIME.solves(ob.session_uid)
+    for angle in (0.4, 0.8, 1.2):
+        scenes.pose(arm, angle)
+        scenes.update()
+    assert RUNTIME.counters["skip:solving"] == 2
+    assert _finish(ob) is not None, "the timer runs on for the catch-up solve"
+    assert _finish(ob) is None
+    assert RUNTIME.solves(ob.session_uid) == solves + 2
+    np.testing.assert_array_equal(scenes.radiance(ob), expected)
+    assert RUNTIME.counters["errors"] == 0
+
+
+def test_deleting_or_loading_during_a_background_solve_drops_it(ball):
+    ob, arm = ball
+    scenes.pose(arm, 0.8)
+    scenes.update()
+    uid, job = ob.session_uid, RUNTIME.find(ob.session_uid).job
+    bpy.data.objects.remove(ob)
+    scenes.update()
+    wait([job])
+    assert sync.poll() is None and RUNTIME.find(uid) is None
+    ob = scenes.sphere("B")
+    scenes.make_translucent(ob, preset="marble")
+    scenes.update()
+    job = RUNTIME.find(ob.session_uid).job
+    bpy.ops.wm.read_homefile(use_empty=True)
+    wait([job])
+    assert sync.poll() is None and not RUNTIME.objects
+    assert RUNTIME.counters["errors"] == 0
+
+
+def test_unregister_during_a_background_solve_leaves_no_timer(ball):
+    ob, arm = ball
+    scenes.pose(arm, 0.8)
+    scenes.update()
+    job = RUNTIME.find(ob.session_uid).job
+    assert bpy.app.timers.is_registered(sync.poll)
+    addon.unregister()
+    try:
+        assert not bpy.app.timers.is_registered(sync.poll) and not RUNTIME.objects
+        wait([job])
+    finally:
+        addon.register()
+
+
+def test_a_background_solve_that_fails_keeps_the_colours_and_says_why(ball, monkeypatch):
+    ob, arm = ball
+    before = scenes.radiance(ob).copy()
+
+    def fail(job):
+        raise ValueError("vertices contain NaN")
+
+    monkeypatch.setattr(sync, "_solve", fail)
+    scenes.pose(arm, 0.8)
+    scenes.update()
+    _finish(ob)
+    assert "NaN" in RUNTIME.find(ob.session_uid).message
+    assert np.array_equal(scenes.radiance(ob), before)
