@@ -27,4 +27,4 @@ def unregister():
     for module in reversed(_MODULES):
         for cls in reversed(module.classes):
             bpy.utils.unregister_class(cls)
-    RUNTIME.shutdown()
+    RUNTIME.reset()

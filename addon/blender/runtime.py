@@ -8,8 +8,9 @@ evaluated mesh (render subdivision levels, animated values) differs from the
 viewport's.
 """
 
+import threading
 from collections import Counter
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -108,25 +109,30 @@ class Runtime:
     def __init__(self):
         self.background = None
         self.interactive = False
-        self._executor = None
+        self._one_at_a_time = threading.Lock()
         self.reset()
 
     def solves_in_background(self):
         return self.interactive if self.background is None else self.background
 
     def submit(self, fn, *args):
-        """Run ``fn(*args)`` on the one worker thread; returns its future."""
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(1, thread_name_prefix="waxwork")
-        return self._executor.submit(fn, *args)
+        """Run ``fn(*args)`` in a new daemon thread, one such call at a time;
+        returns its future. (A thread per solve, not a pool: the bpy 4.2
+        module loses an idle pool's worker between calls, and a daemon
+        thread does not hold up Blender's exit.)"""
+        future = Future()
 
-    def shutdown(self):
-        """Forget everything, and let the worker end once its solve is done
-        (unregister)."""
-        self.reset()
-        if self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._executor = None
+        def run():
+            with self._one_at_a_time:
+                if not future.set_running_or_notify_cancel():
+                    return
+                try:
+                    future.set_result(fn(*args))
+                except BaseException as exc:
+                    future.set_exception(exc)
+
+        threading.Thread(target=run, name="waxwork solve", daemon=True).start()
+        return future
 
     def reset(self):
         """Forget everything (file load, tests, unregister); results of
