@@ -4,22 +4,25 @@
 # needs to render headless (EGL/Mesa). Idempotent: a second run changes nothing.
 #
 # Python 3.13 is looked for in this order: $WAXWORK_PYTHON, python3.13 on PATH,
-# pyenv's 3.13.* versions.
+# pyenv's 3.13.* versions. If a Python 3.11 is found the same way
+# ($WAXWORK_PYTHON311, python3.11, pyenv 3.11.*), .venv-bpy42 gets bpy 4.2
+# (requirements-bpy42.txt), for the Blender tests on the oldest supported Blender.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 fail() { echo "setup_env: FAILED: $*" >&2; exit 1; }
 
+# find_python MINOR [override]: a python3.MINOR, from the override, PATH or pyenv.
 find_python() {
-    local candidates=()
-    [ -n "${WAXWORK_PYTHON:-}" ] && candidates+=("$WAXWORK_PYTHON")
-    command -v python3.13 >/dev/null 2>&1 && candidates+=("$(command -v python3.13)")
+    local minor=$1 candidates=()
+    [ -n "${2:-}" ] && candidates+=("$2")
+    command -v "python3.$minor" >/dev/null 2>&1 && candidates+=("$(command -v "python3.$minor")")
     if command -v pyenv >/dev/null 2>&1; then
         local root; root=$(pyenv root)
-        for p in "$root"/versions/3.13*/bin/python3.13; do [ -x "$p" ] && candidates+=("$p"); done
+        for p in "$root"/versions/3."$minor"*/bin/python3."$minor"; do [ -x "$p" ] && candidates+=("$p"); done
     fi
     for p in "${candidates[@]}"; do
-        if "$p" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 13))' 2>/dev/null; then
+        if "$p" -c "import sys; sys.exit(sys.version_info[:2] != (3, $minor))" 2>/dev/null; then
             echo "$p"; return 0
         fi
     done
@@ -45,7 +48,7 @@ if [ ${#missing[@]} -gt 0 ]; then
     fi
 fi
 
-PY=$(find_python) || fail "Python 3.13 not found (bpy 5.3 needs it): install it, or set WAXWORK_PYTHON=/path/to/python3.13"
+PY=$(find_python 13 "${WAXWORK_PYTHON:-}") || fail "Python 3.13 not found (bpy 5.3 needs it): install it, or set WAXWORK_PYTHON=/path/to/python3.13"
 
 if [ ! -x .venv/bin/python ] || ! .venv/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 13))' 2>/dev/null; then
     rm -rf .venv
@@ -55,3 +58,16 @@ fi
 .venv/bin/python -m pip install --quiet -r requirements-dev.txt || fail "pip install -r requirements-dev.txt"
 .venv/bin/python -c 'import bpy, numpy, OpenEXR, pytest; print("setup_env: ok: bpy", bpy.app.version_string, "numpy", numpy.__version__)' \
     || fail "the environment does not import bpy, numpy, OpenEXR and pytest"
+
+if PY311=$(find_python 11 "${WAXWORK_PYTHON311:-}"); then
+    if [ ! -x .venv-bpy42/bin/python ] || ! .venv-bpy42/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null; then
+        rm -rf .venv-bpy42
+        "$PY311" -m venv .venv-bpy42 || fail "could not create .venv-bpy42 with $PY311"
+    fi
+    .venv-bpy42/bin/python -m pip install --quiet --upgrade pip >/dev/null || fail "pip upgrade (.venv-bpy42)"
+    .venv-bpy42/bin/python -m pip install --quiet -r requirements-bpy42.txt || fail "pip install -r requirements-bpy42.txt"
+    .venv-bpy42/bin/python -c 'import bpy; print("setup_env: ok: .venv-bpy42 with bpy", bpy.app.version_string)' \
+        || fail ".venv-bpy42 does not import bpy"
+else
+    echo "setup_env: no Python 3.11 found: the Blender tests will not run on bpy 4.2 (set WAXWORK_PYTHON311)"
+fi
