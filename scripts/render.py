@@ -31,12 +31,14 @@ ENGINES = {
 
 
 def finish():
-    """End a run through the bpy module. bpy 4.2 segfaults at interpreter
-    exit once any property with an update callback has been registered
-    (reproduced without Waxwork: one ``BoolProperty(update=...)``
-    registered and unregistered), so there the process leaves with
-    ``os._exit`` once its output is flushed; elsewhere normally."""
-    if bpy.app.binary_path == "" and bpy.app.version < (4, 3, 0):
+    """End a run through the bpy module. The 4.x modules do not exit
+    cleanly: 4.2 segfaults at interpreter exit once any property with an
+    update callback has been registered (reproduced without Waxwork: one
+    ``BoolProperty(update=...)`` registered and unregistered), and 4.5 can
+    deadlock at exit in its own delayed file-close thread after a file was
+    loaded (docs/blender.md). There the process leaves with ``os._exit``
+    once its output is flushed; elsewhere normally."""
+    if bpy.app.binary_path == "" and bpy.app.version < (5, 0, 0):
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(0)

@@ -38,10 +38,10 @@ def pytest_sessionfinish(session, exitstatus):
 
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
-    """The bpy 4.2 module segfaults at interpreter exit once a property with
-    an update callback has been registered (``scripts/render.py: finish``):
-    there, leave with pytest's own exit status once everything is reported."""
-    if bpy.app.binary_path == "" and bpy.app.version < (4, 3, 0) and "status" in _EXIT:
+    """The bpy 4.x modules do not exit cleanly (4.2 segfaults, 4.5 can
+    deadlock: ``scripts/render.py: finish``): there, leave with pytest's own
+    exit status once everything is reported."""
+    if bpy.app.binary_path == "" and bpy.app.version < (5, 0, 0) and "status" in _EXIT:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(_EXIT["status"])
