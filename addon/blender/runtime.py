@@ -101,9 +101,9 @@ class Runtime:
     environment_cache : dict
         SH coefficients of environment images, by image.
     background : bool or None
-        Whether viewport solves run in a worker thread; None: in interactive
-        sessions, not in background mode (``bpy.app.background``, set by the
-        glue as ``interactive``).
+        Whether viewport solves run in a worker thread; None (the default):
+        as ``interactive``, which ``register`` sets to ``not
+        bpy.app.background``. Tests set it.
     """
 
     def __init__(self):

@@ -16,6 +16,11 @@ The solver works in a frame where a rigid motion of the object changes
 nothing: object-space positions times the symmetric factor P of the polar
 decomposition ``matrix_world = R P`` (distances are those of world space).
 Irradiance is gathered in world space.
+
+What Blender holds is read in the main thread into a ``_Job`` of plain
+arrays; ``_solve`` (numpy only) runs it, at once, or for viewport updates in
+an interactive session in a worker thread, in which case the ``poll`` timer
+writes the colours (``_finish``) when it is done.
 """
 
 import time
@@ -264,12 +269,13 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False):
             hierarchy=props.HIERARCHIES[settings.hierarchy],
             face_groups=groups,
         )
+    positions = positions.copy()
     job = _Job(
         solver=None if rebuild else state.solver,
         build=build,
         regeometry=regeometry,
         material=material if rebuild or rematerial else None,
-        positions=positions.copy(),
+        positions=positions,
         faces=faces,
         stretch=stretch,
         matrix=matrix,
@@ -280,7 +286,7 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False):
             counts=counts,
             corner_verts=corner_verts.copy(),
             faces=faces,
-            positions=positions.copy(),
+            positions=positions,
             matrix=matrix,
             solver_key=solver_key,
             material=material,
@@ -350,7 +356,7 @@ def _solve(job):
 def _finish(ob, state, job, result):
     """Record a finished ``job``'s inputs and ``result`` in ``state`` and
     write the colours."""
-    t4 = time.perf_counter()
+    t = time.perf_counter()
     solver, B, times = result
     for name, value in job.record.items():
         setattr(state, name, value)
@@ -367,7 +373,7 @@ def _finish(ob, state, job, result):
     state.stats.update(
         times,
         triangles=len(job.faces),
-        ms_overhead=job.ms_read + 1000.0 * (time.perf_counter() - t4),
+        ms_overhead=job.ms_read + 1000.0 * (time.perf_counter() - t),
         mode=solver.mode,
     )
 

@@ -298,10 +298,11 @@ class SubsurfaceSolver:
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
         score = lk.staleness(self.geom, motion, r, e, epoch, self.material, limit)
         k = np.flatnonzero(score > limit)
-        where = k if idx is None else idx[k]
-        k = k[where >= links.bounds[2]]
+        position = k if idx is None else idx[k]
+        one = position >= links.bounds[2]
+        k, position = k[one], position[one]
         if k.size:
-            near = (k if idx is None else idx[k]) >= links.bounds[4]
+            near = position >= links.bounds[4]
             args = (self._corners(), self._history, r[k], e[k], epoch[k], self.material, near)
             score[k] = lk.relative_staleness(self.geom, *args)
         return score
