@@ -38,9 +38,11 @@ from . import mesh_io, props
 from .runtime import RUNTIME
 
 # Events whose viewport solves run in a background thread in an interactive
-# session (``Runtime.solves_in_background``), so that posing and playback do
-# not wait for them; "Update now" and renders solve at once.
-BACKGROUND_EVENTS = ("depsgraph_update", "frame_change", "catch_up")
+# session (``Runtime.solves_in_background``), so that posing and editing do
+# not wait for them. Frame changes solve at once, so that each frame shows
+# its own colours (playback, viewport renders of an animation, scripts that
+# step frames); so do "Update now" and renders.
+BACKGROUND_EVENTS = ("depsgraph_update", "catch_up")
 # Seconds between looks at background solves.
 POLL_SECONDS = 0.05
 EDIT_MODE_MESSAGE = "In Edit Mode: colours are kept and update when you leave Edit Mode"

@@ -132,3 +132,21 @@ def test_a_background_solve_that_fails_keeps_the_colours_and_says_why(ball, monk
     _finish(ob)
     assert "NaN" in RUNTIME.find(ob.session_uid).message
     assert np.array_equal(scenes.radiance(ob), before)
+
+
+def test_frame_changes_solve_at_once(ball):
+    """Each frame shows its own colours (playback, viewport renders of an
+    animation, scripts stepping frames): frame changes do not go to the
+    background."""
+    ob, arm = ball
+    bone = arm.pose.bones["Bone"]
+    for frame, angle in ((1, 0.0), (10, 0.8)):
+        bone.rotation_euler = (angle, 0.0, 0.0)
+        bone.keyframe_insert("rotation_euler", frame=frame)
+    scene = bpy.context.scene
+    scene.frame_set(1)
+    before, solves = scenes.radiance(ob).copy(), RUNTIME.solves(ob.session_uid)
+    scene.frame_set(10)
+    state = RUNTIME.find(ob.session_uid)
+    assert state.job is None and RUNTIME.solves(ob.session_uid) == solves + 1
+    assert np.abs(scenes.radiance(ob) - before).max() > 1e-3
