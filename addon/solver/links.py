@@ -594,13 +594,13 @@ class History:
 
     ``data`` (7, capacity, n) float32: centroid x, y, z, normal x, y, z and
     radius, one component per plane; ``corners`` (9, capacity, L) float32:
-    each leaf triangle's vertices (tree order), for the near links
-    (``relative_staleness``).
+    each leaf triangle's vertices (tree order; x, y, z of the first, ...),
+    for the near links (``relative_staleness``).
     """
 
     def __init__(self, geom, corners, capacity=16):
         self.data = np.empty((7, capacity, geom.centroid.shape[0]), dtype=np.float32)
-        self.corners = np.empty((9, capacity, corners.shape[0]), dtype=np.float32)
+        self.corners = np.empty((9, capacity, corners.shape[1]), dtype=np.float32)
         self.rows = 0
         self.push(geom, corners)
 
@@ -609,11 +609,11 @@ class History:
         return self.rows >= self.data.shape[1] - 1
 
     def push(self, geom, corners):
-        """Add the current geometry (``corners`` (L, 3, 3): the leaf
-        triangles in tree order); returns its row (the new epoch)."""
+        """Add the current geometry (``corners`` (9, L): a row of
+        ``History.corners``); returns its row (the new epoch)."""
         h = self.rows
         self.data[:, h] = components(geom)
-        self.corners[:, h] = corners.reshape(-1, 9).T
+        self.corners[:, h] = corners
         self.rows += 1
         return h
 
@@ -686,8 +686,8 @@ def relative_staleness(geom, corners, history, r, e, epoch, material, near):
     ``near`` links (k,) bool, whose leaf emitter is integrated over its
     triangle, it adds the change of the emitter's corners' distances and
     heights from the receiver and of its edges, so that a triangle's own
-    shear, or a turn in its plane, counts. ``corners`` (L, 3, 3): the leaf
-    triangles now, in tree order."""
+    shear, or a turn in its plane, counts. ``corners`` (9, L) float32: the
+    leaf triangles now, as a row of ``History.corners``."""
     n = history.data.shape[2]
     row = epoch.astype(np.int64) * n
     now, then = components(geom).astype(np.float32), history.data.reshape(7, -1)
@@ -722,9 +722,8 @@ def _corner_change(corners, history, e, row, receiver):
     of the emitter's edges; ``receiver``: its components now and then."""
     L = history.corners.shape[2]
     flat = history.corners.reshape(9, -1)
-    now = corners.reshape(-1, 9).T.astype(np.float32)
     shapes = []
-    for src, at, c in ((now, e, receiver[0]), (flat, row * L + e, receiver[1])):
+    for src, at, c in ((corners, e, receiver[0]), (flat, row * L + e, receiver[1])):
         u = [[np.take(src[3 * j + i], at) - c[i] for i in range(3)] for j in range(3)]
         edges = [[u[(j + 1) % 3][i] - u[j][i] for i in range(3)] for j in range(3)]
         shapes.append([_dot(w, w) ** 0.5 for w in u + edges] + [_dot(c[3:6], w) for w in u])

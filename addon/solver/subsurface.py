@@ -161,6 +161,7 @@ class SubsurfaceSolver:
         self._leaf_vertices_mm = vmm
         self._triangles_mm = vmm[self._leaf_faces]
         self.geom = node_geometry(self.tree, self._triangles_mm)
+        self._corner_planes = None
         self._leaf_normal = lk._unit(self.geom.normal[: self.tree.n_leaves])
 
     def update_geometry(self, vertices):
@@ -308,8 +309,12 @@ class SubsurfaceSolver:
         return score
 
     def _corners(self):
-        """The leaf triangles (L, 3, 3), mm, in tree order."""
-        return self._triangles_mm[self.tree.order]
+        """The leaf triangles' corners (9, L) float32, mm, in tree order (as
+        ``links.History`` keeps them), made once per geometry."""
+        if self._corner_planes is None:
+            corners = self._triangles_mm[self.tree.order].reshape(-1, 9).T
+            self._corner_planes = np.ascontiguousarray(corners, dtype=np.float32)
+        return self._corner_planes
 
     def _relink_stale(self, parts, stale, now):
         """Re-test the stale links only (at most ``update_budget`` of them,
