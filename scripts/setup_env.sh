@@ -50,24 +50,24 @@ fi
 
 PY=$(find_python 13 "${WAXWORK_PYTHON:-}") || fail "Python 3.13 not found (bpy 5.3 needs it): install it, or set WAXWORK_PYTHON=/path/to/python3.13"
 
-if [ ! -x .venv/bin/python ] || ! .venv/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 13))' 2>/dev/null; then
-    rm -rf .venv
-    "$PY" -m venv .venv || fail "could not create .venv with $PY"
-fi
-.venv/bin/python -m pip install --quiet --upgrade pip >/dev/null || fail "pip upgrade"
-.venv/bin/python -m pip install --quiet -r requirements-dev.txt || fail "pip install -r requirements-dev.txt"
-.venv/bin/python -c 'import bpy, numpy, OpenEXR, pytest; print("setup_env: ok: bpy", bpy.app.version_string, "numpy", numpy.__version__)' \
-    || fail "the environment does not import bpy, numpy, OpenEXR and pytest"
-
-if PY311=$(find_python 11 "${WAXWORK_PYTHON311:-}"); then
-    if [ ! -x .venv-bpy42/bin/python ] || ! .venv-bpy42/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null; then
-        rm -rf .venv-bpy42
-        "$PY311" -m venv .venv-bpy42 || fail "could not create .venv-bpy42 with $PY311"
+# make_venv DIR PYTHON MINOR REQUIREMENTS: DIR as a venv of python3.MINOR
+# (made again if it is another Python), with REQUIREMENTS installed, and
+# checked to import everything the tests use.
+make_venv() {
+    local dir=$1 py=$2 minor=$3 req=$4
+    if [ ! -x "$dir/bin/python" ] || ! "$dir/bin/python" -c "import sys; sys.exit(sys.version_info[:2] != (3, $minor))" 2>/dev/null; then
+        rm -rf "$dir"
+        "$py" -m venv "$dir" || fail "could not create $dir with $py"
     fi
-    .venv-bpy42/bin/python -m pip install --quiet --upgrade pip >/dev/null || fail "pip upgrade (.venv-bpy42)"
-    .venv-bpy42/bin/python -m pip install --quiet -r requirements-bpy42.txt || fail "pip install -r requirements-bpy42.txt"
-    .venv-bpy42/bin/python -c 'import bpy; print("setup_env: ok: .venv-bpy42 with bpy", bpy.app.version_string)' \
-        || fail ".venv-bpy42 does not import bpy"
+    "$dir/bin/python" -m pip install --quiet --upgrade pip >/dev/null || fail "pip upgrade ($dir)"
+    "$dir/bin/python" -m pip install --quiet -r "$req" || fail "pip install -r $req"
+    "$dir/bin/python" -c "import bpy, numpy, OpenEXR, pytest; print('setup_env: ok: $dir with bpy', bpy.app.version_string, 'numpy', numpy.__version__)" \
+        || fail "$dir does not import bpy, numpy, OpenEXR and pytest"
+}
+
+make_venv .venv "$PY" 13 requirements-dev.txt
+if PY311=$(find_python 11 "${WAXWORK_PYTHON311:-}"); then
+    make_venv .venv-bpy42 "$PY311" 11 requirements-bpy42.txt
 else
     echo "setup_env: no Python 3.11 found: the Blender tests will not run on bpy 4.2 (set WAXWORK_PYTHON311)"
 fi

@@ -271,29 +271,23 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False):
             hierarchy=props.HIERARCHIES[settings.hierarchy],
             face_groups=groups,
         )
-    positions = positions.copy()
     job = _Job(
         solver=None if rebuild else state.solver,
         build=build,
         regeometry=regeometry,
-        material=material if rebuild or rematerial else None,
-        positions=positions,
-        faces=faces,
+        rematerial=rematerial,
         stretch=stretch,
-        matrix=matrix,
         lights=shared.lights,
         environment=environment,
         shadow_resolution=shadow_resolution,
-        record=dict(
-            counts=counts,
-            corner_verts=corner_verts.copy(),
-            faces=faces,
-            positions=positions,
-            matrix=matrix,
-            solver_key=solver_key,
-            material=material,
-            irradiance_key=irradiance_key,
-        ),
+        counts=counts,
+        corner_verts=corner_verts.copy(),
+        faces=faces,
+        positions=positions.copy(),
+        matrix=matrix,
+        solver_key=solver_key,
+        material=material,
+        irradiance_key=irradiance_key,
         ms_read=1000.0 * (time.perf_counter() - t0),
     )
     if asynchronous:
@@ -309,22 +303,31 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False):
 @dataclass
 class _Job:
     """Everything one solve needs, read from Blender beforehand (plain
-    arrays and numbers: a background thread runs it), and the inputs to
-    record once it is done (``record``)."""
+    arrays and numbers: a background thread runs it): what to redo, and the
+    inputs, which ``_finish`` records as the ones last solved
+    (``_RECORDED``)."""
 
     solver: object
     build: dict | None
     regeometry: bool
-    material: object
-    positions: np.ndarray
-    faces: np.ndarray
+    rematerial: bool
     stretch: np.ndarray
-    matrix: np.ndarray
     lights: list
     environment: object
     shadow_resolution: int
-    record: dict
+    counts: tuple
+    corner_verts: np.ndarray
+    faces: np.ndarray
+    positions: np.ndarray
+    matrix: np.ndarray
+    solver_key: tuple
+    material: object
+    irradiance_key: tuple
     ms_read: float
+
+
+# The inputs of a job that ``ObjectState`` keeps to compare the next update with.
+_RECORDED = ("counts", "corner_verts", "faces", "positions", "matrix", "solver_key", "material", "irradiance_key")
 
 
 def _solve(job):
@@ -338,14 +341,14 @@ def _solve(job):
     else:
         if job.regeometry:
             solver.update_geometry(solver_vertices)
-        if job.material is not None:
+        if job.rematerial:
             solver.set_material(job.material)
     t2 = time.perf_counter()
     m = job.matrix
     world_vertices = job.positions.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
     world_faces = job.faces if np.linalg.det(m[:3, :3]) > 0 else job.faces[:, ::-1]
-    eta = job.record["material"].eta
-    E = face_irradiance(world_vertices, world_faces, job.lights, job.environment, eta, job.shadow_resolution)
+    eta, shadows = job.material.eta, job.shadow_resolution
+    E = face_irradiance(world_vertices, world_faces, job.lights, job.environment, eta, shadows)
     t3 = time.perf_counter()
     B = solver.vertex_radiosity(E)
     t4 = time.perf_counter()
@@ -360,8 +363,8 @@ def _finish(ob, state, job, result):
     write the colours."""
     t = time.perf_counter()
     solver, B, times = result
-    for name, value in job.record.items():
-        setattr(state, name, value)
+    for name in _RECORDED:
+        setattr(state, name, getattr(job, name))
     state.solver, state.B = solver, B
     state.solves += 1
     RUNTIME.counters["solves"] += 1
