@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchdocs import write_section  # noqa: E402
 
-from addon.solver import Material, SubsurfaceSolver, brute_force_radiosity  # noqa: E402
+from addon.solver import Material, SubsurfaceSolver, brute_force_radiosity, compiled, warm_up  # noqa: E402
 from addon.solver.io_mesh import read_mesh, sphere  # noqa: E402
 from addon.solver.mesh import face_geometry  # noqa: E402
 
@@ -145,6 +145,9 @@ def main():
         print(s, flush=True)
         lines.append(s)
 
+    warm_up()
+    kernels = f"compiled (numba {compiled.numba.__version__})" if compiled.ENABLED else "numpy only"
+
     # 1. Table 3: spheres (8 4^k triangles) and the test models, 10 cm, marble.
     cases = [(f"sphere-{8 * 4**k}", *sphere(k, 50.0)) for k in (4, 5, 6) + (() if args.quick else (7,))]
     for name in ("woody.obj", "spot.obj", "cheburashka.obj") + (() if args.quick else ("stanford-bunny.obj",)):
@@ -158,7 +161,8 @@ def main():
     out("to 8K triangles, else 300 random receivers). Incremental: one frame of a whole-mesh wobble (every vertex")
     out("moves up to 0.5 mm); incremental, pose: the second frame of a bend of the mesh's last 15% along its")
     out("longest axis (0.6 mm more at the tip); render: a new irradiance. Memory: the link set, and the peak")
-    out("traced by tracemalloc during an on-the-fly solve.")
+    out(f"traced by tracemalloc during an on-the-fly solve. Kernels: {kernels}, timed after a warm-up solve")
+    out("(`warm_up`: compilation is not timed).")
     out()
     out(
         "| mesh | triangles | links | links / tri | on-the-fly ms | incremental ms (recomputed) |"
@@ -216,6 +220,27 @@ def main():
         lpt = [r[2] / r[1] for r in spheres]
         ratios = [b / a for a, b in itertools.pairwise(lpt)]
         out(f"Links per triangle per four-fold increase: {', '.join(f'{q:.2f}x' for q in ratios)} (floor: < 1.3x).")
+        out()
+
+    # 1b. The compiled kernels against the numpy code, on the 32K sphere.
+    if compiled.ENABLED:
+        v, f = sphere(6, 50.0)
+        E = lighting(v, f)
+        fast = timed_modes(v, f, E)
+        compiled.ENABLED = False
+        slow = timed_modes(v, f, E)
+        compiled.ENABLED = True
+        err = np.abs(fast["B"] - slow["B"]).max() / np.abs(slow["B"]).max()
+        out("## Compiled kernels against the numpy code (32,768-triangle sphere)")
+        out()
+        out(f"Same links; B differs by at most {err:.1e} of its peak (the near-field quadratures differ within")
+        out("their tolerance).")
+        out()
+        out("| mode | numpy ms | compiled ms | speed-up |")
+        out("|---|---|---|---|")
+        for key, label in (("on-the-fly", "on-the-fly"), ("incremental", "incremental"), ("pose", "incremental, pose"),
+                           ("render", "render")):  # fmt: skip
+            out(f"| {label} | {1e3 * slow[key]:.0f} | {1e3 * fast[key]:.0f} | {slow[key] / fast[key]:.1f}x |")
         out()
 
     # 2. Time against error: a tolerance sweep on the 8K sphere (full brute force).

@@ -4,6 +4,7 @@ unregister in reverse; errors during registration propagate."""
 
 import bpy
 
+from .. import solver
 from . import handlers, material, operators, props, sync, ui
 from .runtime import RUNTIME
 
@@ -17,6 +18,10 @@ def register():
     props.register()
     handlers.register_handlers()
     RUNTIME.interactive = not bpy.app.background
+    if RUNTIME.interactive:
+        # The solver's kernels compile (or load from numba's cache) behind the
+        # interface, before the first object needs them.
+        RUNTIME.submit(solver.warm_up)
 
 
 def unregister():

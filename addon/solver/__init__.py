@@ -1,5 +1,6 @@
 """Waxwork's solver: multiple subsurface scattering with the dipole BSSRDF on
-triangle meshes, in numpy only (Mertens et al. 2003).
+triangle meshes, in numpy (Mertens et al. 2003), with compiled kernels for
+its per-link loops when numba is installed (``compiled``).
 
 Glossary (one spelling per symbol; lengths in mm inside the solver):
 
@@ -26,7 +27,7 @@ from .form_factor import form_factor
 from .fresnel import F_dr, F_r, F_t
 from .materials import PRESETS, Material
 from .reference import brute_force_radiosity, form_factor_reference
-from .subsurface import DEFAULT_TOLERANCE, MODES, SubsurfaceSolver
+from .subsurface import DEFAULT_TOLERANCE, MODES, SubsurfaceSolver, warm_up
 
 __all__ = [
     "DEFAULT_TOLERANCE",
@@ -44,4 +45,5 @@ __all__ = [
     "brute_force_radiosity",
     "form_factor",
     "form_factor_reference",
+    "warm_up",
 ]

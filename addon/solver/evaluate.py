@@ -7,6 +7,8 @@ import itertools
 
 import numpy as np
 
+from . import compiled
+
 # Links per chunk of the sorted gather, divided by the coefficients per link.
 _CHUNK = 1 << 16
 
@@ -35,6 +37,21 @@ def gather(recv, emit, rows, E_channels, out, starts=None):
     row.
     """
     if recv.size == 0:
+        return out
+    if compiled.ENABLED:
+        if starts is None:
+            compiled.gather(recv, emit, rows, E_channels, out, np.zeros(0, np.int64))
+            return out
+        # Threads take whole receivers, so that none adds to another's rows.
+        cut = np.unique(np.r_[np.searchsorted(starts, np.arange(0, recv.size, compiled.CHUNK)), starts.size])
+        ends = np.r_[starts, recv.size]
+
+        def part(a, b):
+            lo, hi = cut[a], cut[b]
+            span = slice(ends[lo], ends[hi])
+            compiled.gather(recv[span], emit[span], rows[:, :, span], E_channels, out, starts[lo:hi] - ends[lo])
+
+        compiled.parallel_map(part, cut.size - 1, 1)
         return out
     n, c = out.shape[0], rows.shape[0]
     if starts is None:
@@ -71,6 +88,8 @@ def push_down(tree, geom, acc, leaf_normal):
     L, n = tree.n_leaves, acc.shape[0]
     if n == L:
         return np.zeros((L, 3))
+    if compiled.ENABLED:
+        return compiled.push_down(tree.parent, geom.centroid, geom.normal, acc, leaf_normal, np.empty((L, 3)))
     inner = acc[L:]
     xN = np.concatenate([geom.centroid[L:], geom.normal[L:]], axis=1)
     const = inner[:, 0] - np.einsum("njc,nj->nc", inner[:, 1:7], xN)

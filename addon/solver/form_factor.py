@@ -33,44 +33,23 @@ Triangles far from the pole compared with their size use a 7-point cubature
 rule, and degenerate ones a point sample (their area is zero or nearly so).
 """
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 
+from . import compiled
+from .cubature import GL_ORDERS, TRIANGLE_BARY, TRIANGLE_W
 from .dipole import POLE_CLEARANCE, R_d_inverse, pole_offsets, pole_term
 
 DEFAULT_TOLERANCE = 1e-5
 """Target relative error of each form factor (of the quadrature, before
 rounding); the benchmark shows the errors reached."""
 
-# Gauss-Legendre orders a range may use; the planner picks the cheapest
-# (segments x order) that meets the error target.
-_ORDERS = (2, 3, 4, 6, 8, 12)
-_ORDER_ARRAY = np.array(_ORDERS)
+_ORDER_ARRAY = np.array(GL_ORDERS)
 # Fraction of the strip of analyticity the error model relies on.
 _STRIP_MARGIN = 0.75
 # Orders of the broadcast path that most poles take (see _edge_integrals):
 # two groups keep the regrouping cheap (measured faster than five).
 _FAST_ORDERS = (4, 8)
-_GL = {p: np.polynomial.legendre.leggauss(p) for p in _ORDERS}
-
-# Symmetric 7-point rule of degree 5 on the triangle (Dunavant 1985, Table 5):
-# barycentric coordinates (3 per point) and weights summing to 1.
-_a1, _b1 = 0.059715871789770, 0.470142064105115
-_a2, _b2 = 0.797426985353087, 0.101286507323456
-_CUBATURE_BARY = np.array(
-    [
-        [1 / 3, 1 / 3, 1 / 3],
-        [_a1, _b1, _b1],
-        [_b1, _a1, _b1],
-        [_b1, _b1, _a1],
-        [_a2, _b2, _b2],
-        [_b2, _a2, _b2],
-        [_b2, _b2, _a2],
-    ]
-)
-_CUBATURE_W = np.array([0.225] + [0.132394152788506] * 3 + [0.125939180544827] * 3)
+_GL = {p: np.polynomial.legendre.leggauss(p) for p in GL_ORDERS}
 
 # Exponential decay beyond which a contribution is dropped (or, in the G form,
 # replaced by its exact exponential-free limit): e^{-40} ~ 4e-18.
@@ -112,19 +91,6 @@ def _check_inputs(triangles, points, normals, mm_per_unit):
     return triangles, points, normals / length, mm_per_unit
 
 
-def _parallel_map(func, m, chunk=_CHUNK):
-    """Apply ``func(start, stop)`` over [0, m) in chunks on all cores."""
-    bounds = [(i, min(i + chunk, m)) for i in range(0, m, chunk)]
-    workers = min(os.cpu_count() or 1, len(bounds))
-    if workers <= 1:
-        for b in bounds:
-            func(*b)
-        return
-    with ThreadPoolExecutor(workers) as pool:
-        for _ in pool.map(lambda b: func(*b), bounds):
-            pass
-
-
 def form_factor(triangles, points, normals, material, mm_per_unit=1.0, tolerance=DEFAULT_TOLERANCE):
     """Semi-analytic form factor of each triangle seen from its receiver.
 
@@ -161,13 +127,33 @@ def form_factor(triangles, points, normals, material, mm_per_unit=1.0, tolerance
     F = np.zeros((m, 3))
     offset, z, sigma_tr = pole_offsets(material)
     scale = material.alpha_prime / (4.0 * np.pi)
+    if compiled.ENABLED:
+        every, out = np.arange(m), np.empty((3, m))
+
+        def part(lo, hi):
+            pairs = every[lo:hi]
+            compiled_form_factor(triangles, pairs, points, pairs, normals, material, tolerance, out[:, lo:hi])
+
+        compiled.parallel_map(part, m, compiled.CHUNK // 8)
+        return out.T
 
     def run(lo, hi):
         I = _pole_integrals(triangles[lo:hi], points[lo:hi], normals[lo:hi], offset, z, sigma_tr, tolerance)
         F[lo:hi] = scale * (I[:, :3] + I[:, 3:])
 
-    _parallel_map(run, m)
+    compiled.parallel_map(run, m, _CHUNK)
     return F
+
+
+def compiled_form_factor(triangles, tri_index, points, point_index, normals, material, tolerance, out):
+    """``form_factor`` by ``compiled.form_factor`` into ``out`` (3, k), for
+    the triangles ``triangles[tri_index]`` (mm) seen from ``points[point_index]``
+    (mm) and normals ``normals[point_index]``, inputs checked by the caller."""
+    offset, z, sigma = pole_offsets(material)
+    return compiled.form_factor(
+        triangles, tri_index, points, point_index, normals, offset, z, sigma, material.alpha_prime / (4.0 * np.pi),
+        float(tolerance), POLE_CLEARANCE, _DEGENERATE, _DECAY_CUTOFF, _GROWTH, _STRIP_MARGIN, out,
+    )  # fmt: skip
 
 
 def _pole_integrals(tri, x, N, offset, z, sigma, tol):
@@ -294,13 +280,13 @@ def _cubature(w, n, area, N, H0, HN, h, offset, z, sigma):
     ``|q - d|^2 = |q - x|^2 - 2 c (q - x).N + c^2``: the points are shared
     by the six poles of a pair.
     """
-    Q = np.tensordot(_CUBATURE_BARY, w, axes=(1, 0))  # cubature points minus x, (7, 3, k)
+    Q = np.tensordot(TRIANGLE_BARY, w, axes=(1, 0))  # cubature points minus x, (7, 3, k)
     qq = _dot(Q, Q)[..., None]  # (7, k, 1)
     qN = _dot(Q, N[None])[..., None]
     h_true = H0[:, None] + HN[:, None] * offset
     s2 = qq - 2.0 * offset * qN + offset**2 + (h * h - h_true * h_true)
     values = pole_term(np.sqrt(s2), z, sigma)  # (7, k, P)
-    return area[:, None] * _weighted_sum(_CUBATURE_W, values)
+    return area[:, None] * _weighted_sum(TRIANGLE_W, values)
 
 
 def _weighted_sum(w, values):
@@ -338,9 +324,9 @@ def _plan(length, beta, tol):
     lowest order that suffices (``_order_needed``), else segments of the
     highest order. Returns order (k,) int and n_seg (k,) int."""
     slot = np.searchsorted(_ORDER_ARRAY, _order_needed(length, beta, tol))
-    order = _ORDER_ARRAY[np.minimum(slot, len(_ORDERS) - 1)]
-    b_max = _b_for(_ORDERS[-1], tol)
-    n_seg = np.where(slot < len(_ORDERS), 1, np.ceil(length * b_max / (2.0 * _STRIP_MARGIN * beta)))
+    order = _ORDER_ARRAY[np.minimum(slot, len(GL_ORDERS) - 1)]
+    b_max = _b_for(GL_ORDERS[-1], tol)
+    n_seg = np.where(slot < len(GL_ORDERS), 1, np.ceil(length * b_max / (2.0 * _STRIP_MARGIN * beta)))
     return order, n_seg.astype(np.int64)
 
 
@@ -352,7 +338,7 @@ def _integrate(lo, hi, beta, tol, integrand, params):
     length = hi - lo
     order, n_seg = _plan(length, beta, tol)
     total = np.zeros(k)
-    for p in _ORDERS:
+    for p in GL_ORDERS:
         sel = np.flatnonzero(order == p)
         if sel.size == 0:
             continue

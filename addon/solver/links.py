@@ -16,8 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import compiled
+from .cubature import TRIANGLE_BARY, TRIANGLE_W
 from .dipole import POLE_CLEARANCE, pole_offsets, pole_term
-from .form_factor import form_factor, form_factor_point
+from .form_factor import compiled_form_factor, form_factor, form_factor_point
 
 # Links per block in coefficient computations.
 _BLOCK = 8192
@@ -170,7 +172,10 @@ def arrange(n_leaves, far, cubature, near, by_receiver):
     kind = np.concatenate([2 * leaf + cubature, np.full(near.shape[0], 4)]).astype(np.int64)
     recv = np.concatenate([far[:, 0], near[:, 0]])
     emit = np.concatenate([far[:, 1], near[:, 1]])
-    if by_receiver:
+    if compiled.ENABLED:
+        n = int(recv.max(initial=0)) + 1 if by_receiver else 1
+        order = compiled.counting_order(kind * n + recv if by_receiver else kind, len(RUNS) * n)
+    elif by_receiver:
         n = int(recv.max(initial=0)) + 1
         key = kind * n + recv
         # An unstable sort of 32-bit keys is several times faster (SIMD), and
@@ -241,6 +246,15 @@ def refine(tree, geom, material, oracle, start=None):
     while r_cand.size:
         tested += r_cand.size
         bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
+        if compiled.ENABLED:
+            args = (is_leaf, geom.radius, tree.child_ptr, tree.children)
+            far_r, far_e, far_c, near_r, near_e, r_cand, e_cand = compiled.refine_round(
+                r_cand, e_cand, bad_e, bad_r, cubature, *args
+            )
+            far.append(np.stack([far_r, far_e], axis=1))
+            cub.append(far_c)
+            near.append(np.stack([near_r, near_e], axis=1))
+            continue
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
         leaf_r, leaf_e = is_leaf[r_cand], is_leaf[e_cand]
         both = ~ok & leaf_r & leaf_e
@@ -268,6 +282,19 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
     geom = oracle_geometry(geom, oracle)
+    if compiled.ENABLED and isinstance(oracle, Oracle):
+        m = material
+
+        def part(lo, hi):
+            compiled.link_badness(
+                geom.centroid, geom.normal, geom.radius, geom.area, geom.flatness, is_leaf, r[lo:hi], e[lo:hi],
+                m.z_r, m.z_v, m.sigma_tr, m.alpha_prime / (4.0 * np.pi), oracle.absolute * m.total_diffuse_reflectance,
+                oracle.relative, oracle.emitter_scale, oracle.receiver_scale, bad_e[lo:hi], bad_r[lo:hi],
+                cubature[lo:hi],
+            )  # fmt: skip
+
+        compiled.parallel_map(part, k)
+        return bad_e, bad_r, cubature
 
     def block(lo, hi):
         bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = _link_badness(geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle)
@@ -420,22 +447,32 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
 
     summed over the poles and points, times ``alpha'/(4 pi)``.
     """
-    from .form_factor import _CUBATURE_BARY, _CUBATURE_W
-
     k = r.shape[0]
     if out is None:
         out = np.empty((7 if gradients else 1, 3, k))
+    if compiled.ENABLED:
+        offset, z, sigma = pole_offsets(material)
+
+        def part(lo, hi):
+            compiled.far_coefficients(
+                geom.centroid, geom.normal, geom.area, geom.second_moment, triangles, tree.order, r[lo:hi],
+                e[lo:hi], bool(cubature), bool(gradients), offset, z, sigma, material.alpha_prime / (4.0 * np.pi),
+                POLE_CLEARANCE, out[:, :, lo:hi],
+            )  # fmt: skip
+
+        compiled.parallel_map(part, k)
+        return out
 
     def block(lo, hi):
         rr, ee = r[lo:hi], e[lo:hi]
         if cubature:
             tri = triangles[np.take(tree.order, ee)]
             pts = (
-                _CUBATURE_BARY[:, 0, None] * tri[:, None, 0]
-                + _CUBATURE_BARY[:, 1, None] * tri[:, None, 1]
-                + _CUBATURE_BARY[:, 2, None] * tri[:, None, 2]
+                TRIANGLE_BARY[:, 0, None] * tri[:, None, 0]
+                + TRIANGLE_BARY[:, 1, None] * tri[:, None, 1]
+                + TRIANGLE_BARY[:, 2, None] * tri[:, None, 2]
             )
-            w, M = np.take(geom.area, ee)[:, None] * _CUBATURE_W[None, :], None
+            w, M = np.take(geom.area, ee)[:, None] * TRIANGLE_W[None, :], None
         else:
             pts = np.take(geom.centroid, ee, axis=0)[:, None, :]
             w, M = np.take(geom.area, ee)[:, None], np.take(geom.second_moment, ee, axis=0)
@@ -562,6 +599,16 @@ def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None
     paper's Table 5 compares)."""
     if out is None:
         out = np.empty((3, r.shape[0]))
+    if compiled.ENABLED and not point:
+        t = np.take(tree.order, e)
+
+        def part(lo, hi):
+            compiled_form_factor(
+                triangles, t[lo:hi], geom.centroid, r[lo:hi], geom.normal, material, tolerance, out[:, lo:hi]
+            )
+
+        compiled.parallel_map(part, r.shape[0], compiled.CHUNK // 8)
+        return out
 
     def block(lo, hi):
         tri = triangles[np.take(tree.order, e[lo:hi])]

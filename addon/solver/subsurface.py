@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 
+from . import compiled
 from . import links as lk
 from .evaluate import gather, pull_up, push_down
 from .hierarchy import node_geometry
@@ -297,6 +298,16 @@ class SubsurfaceSolver:
         each other (``links.relative_staleness``)."""
         at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
+        if compiled.ENABLED:
+            m, h = self.material, self._history
+            reach = (3.0 / float(m.z_r.min()) + float(m.sigma_tr.max())) * motion.max(axis=0)
+            now = lk.components(self.geom).astype(np.float32)
+            return compiled.staleness(
+                reach, motion, self.geom.radius, self.geom.centroid, r, e, epoch,
+                np.zeros(0, np.int64) if idx is None else idx, int(links.bounds[2]), int(links.bounds[4]), now,
+                h.data.reshape(7, -1), self._corners(), h.corners.reshape(9, -1), float(m.z_r.min()),
+                float(m.z_v.max()), float(m.sigma_tr.max()), float(limit), np.empty(r.shape[0]),
+            )  # fmt: skip
         score = lk.staleness(self.geom, motion, r, e, epoch, self.material, limit)
         k = np.flatnonzero(score > limit)
         position = k if idx is None else idx[k]
@@ -484,6 +495,26 @@ class SubsurfaceSolver:
         B_fine = self._B_leaf[self._slot]
         a = self.geom.area[self._slot]
         return vertex_average(self._leaf_faces, self._leaf_vertices_mm.shape[0], B_fine, a)[: len(self.vertices)]
+
+
+def warm_up():
+    """Compile the solver's kernels (``compiled``, when numba is there) with
+    a small solve in every mode, so that a first real solve does not wait for
+    it (seconds, once per installation: numba caches the machine code)."""
+    if not compiled.ENABLED:
+        return
+    from .io_mesh import sphere
+
+    v, f = sphere(3, 50.0)
+    E = np.ones((f.shape[0], 3))
+    cap = v.copy()
+    cap[v[:, 2] > 40.0, 0] += 1.0
+    for mode in MODES:
+        s = SubsurfaceSolver(v, f, Material.preset("marble"), mode=mode)
+        s.face_radiosity(E)
+        for w in (cap, v * np.array([1.0, 1.0, 1.2])):
+            s.update_geometry(w)
+            s.face_radiosity(E)
 
 
 def _budget(stale, score, budget):

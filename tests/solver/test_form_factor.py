@@ -106,7 +106,7 @@ def test_planar_reciprocity():
 
 def _triangle_points(t, levels):
     """Points and area weights of the 7-point rule on a triangle split 4^levels times."""
-    from addon.solver.form_factor import _CUBATURE_BARY, _CUBATURE_W
+    from addon.solver.cubature import TRIANGLE_BARY, TRIANGLE_W
 
     tris = t[None]
     for _ in range(levels):
@@ -114,8 +114,8 @@ def _triangle_points(t, levels):
         ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
         tris = np.concatenate([np.stack(v, 1) for v in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
     area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
-    pts = np.einsum("qj,kjc->kqc", _CUBATURE_BARY, tris).reshape(-1, 3)
-    return pts, (area[:, None] * _CUBATURE_W).ravel()
+    pts = np.einsum("qj,kjc->kqc", TRIANGLE_BARY, tris).reshape(-1, 3)
+    return pts, (area[:, None] * TRIANGLE_W).ravel()
 
 
 @pytest.mark.parametrize("where", ["vertex", "edge", "inside", "on_plane_outside"])

@@ -1,0 +1,655 @@
+"""Compiled per-link kernels (numba), used in place of the numpy code when
+numba can be imported: the oracle's test, far-link coefficients, the gather
+and the push-down, one link (or node) at a time in a loop.
+
+Each kernel computes what its numpy counterpart computes, named in its
+docstring; the numpy code stays the reference and the fallback (a Blender
+without numba, or ``WAXWORK_NUMPY_ONLY=1``), and the tests run both. Per link
+the numpy code makes each step an array pass with temporaries (0.2 to 3 us a
+link); compiled, a link's steps stay in registers (docs/design.md, "Compiled
+kernels"). Kernels release the GIL, so that Blender's background solves leave
+the interface responsive and callers can share a kernel's links between
+threads (``parallel_map``).
+"""
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from .cubature import GL_ORDERS, TRIANGLE_BARY, TRIANGLE_W
+
+try:
+    if os.environ.get("WAXWORK_NUMPY_ONLY"):
+        raise ImportError("WAXWORK_NUMPY_ONLY is set")
+    import numba
+except ImportError:
+    numba = None
+
+ENABLED = numba is not None
+"""Whether the solver uses these kernels (tests switch it off to run the
+numpy code)."""
+
+# Items per kernel call when work is shared between threads.
+CHUNK = 1 << 15
+
+
+def parallel_map(func, n, chunk=CHUNK):
+    """``func(start, stop)`` over [0, n) in chunks, on all cores (numpy's
+    ufuncs and these kernels release the GIL)."""
+    bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
+    workers = min(os.cpu_count() or 1, len(bounds))
+    if workers <= 1:
+        for b in bounds:
+            func(*b)
+        return
+    with ThreadPoolExecutor(workers) as pool:
+        for _ in pool.map(lambda b: func(*b), bounds):
+            pass
+
+
+def _jit(fn):
+    if numba is None:
+        return fn
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+@_jit
+def _pole_term(s, z, sigma):
+    ss = sigma * s
+    return z * (1.0 + ss) * math.exp(-ss) / (s * s * s)
+
+
+# fmt: off
+@_jit
+def link_badness(centroid, normal, radius, area, flatness, is_leaf, r, e, z_r, z_v, sigma, transport_scale,
+                 absolute, relative, emitter_scale, receiver_scale, bad_e, bad_r, cubature):
+# fmt: on
+    """``links._link_badness`` for the default oracle, into ``bad_e``,
+    ``bad_r`` (k,) and ``cubature`` (k,) bool. ``transport_scale`` (3,) is
+    ``alpha'/(4 pi)``; ``absolute`` (3,) the oracle's absolute budget per
+    channel (``absolute * R_d total``).
+
+    Which values are at most 1, and ``cubature`` where both are, are the
+    numpy code's; the values themselves are bounds where that is decided
+    early (a channel within budget without its transport; a link over
+    budget on both sides), which is all its callers read."""
+    zv_max = z_v.max()
+    for i in range(r.shape[0]):
+        a, b = r[i], e[i]
+        w0 = centroid[b, 0] - centroid[a, 0]
+        w1 = centroid[b, 1] - centroid[a, 1]
+        w2 = centroid[b, 2] - centroid[a, 2]
+        wN = w0 * normal[a, 0] + w1 * normal[a, 1] + w2 * normal[a, 2]
+        ww = w0 * w0 + w1 * w1 + w2 * w2
+        r_e = radius[b]
+        leaf_r = is_leaf[a]
+        reach = r_e if leaf_r else radius[a] + r_e
+        if leaf_r:
+            r_r = 0.0
+        else:
+            spread = zv_max * math.sqrt(max(2.0 * (1.0 - flatness[a]), 0.0))
+            r_r = max(radius[a], spread)
+        leaf_e = is_leaf[b]
+        A = area[b]
+        be, br, cub, overlap = 0.0, 0.0, False, False
+        for c in range(3):
+            zr, zv, sg = z_r[c], z_v[c], sigma[c]
+            near_r = math.sqrt(max(ww + 2.0 * zr * wN + zr * zr, 0.0)) - reach
+            near_v = math.sqrt(max(ww - 2.0 * zv * wN + zv * zv, 0.0)) - reach
+            sep = min(near_r, near_v)
+            if not sep > 1e-9:
+                overlap = True
+                break
+            kappa = 3.0 / sep + sg
+            q_e = min(r_e * kappa, 1e5)
+            q_r = min(r_r * kappa, 1e5)
+            eta = min(r_e / sep, 1e5)
+            err_point = emitter_scale * q_e * q_e * q_e / 6.0
+            eta3 = eta * eta * eta
+            sr = min(sg * r_e, 1e5)
+            sr3 = sr * sr * sr
+            err_cub = 0.1 * eta3 * eta3 + sr3 * sr3 / 720.0
+            err_e = min(err_point, err_cub) if leaf_e else err_point
+            err_r = receiver_scale * q_r * q_r / 2.0
+            # The transport (two exponentials) can only raise the budget
+            # above ``relative``: a channel that passes without it needs none.
+            budget = relative
+            if err_e > relative or err_r > relative or (leaf_e and err_point > relative):
+                transport = A * transport_scale[c] * (
+                    _pole_term(max(near_r, zr), zr, sg) + _pole_term(max(near_v, zv), zv, sg)
+                )
+                budget = max(relative, absolute[c] / max(transport, 1e-30))
+            be = max(be, err_e / budget)
+            br = max(br, max(err_r / budget, 0.2 * q_r))
+            cub = cub or (leaf_e and err_point > budget)
+            if be > 1.0 and br > 1.0:
+                break  # fails on both sides whatever the other channels say
+        if overlap:
+            bad_e[i], bad_r[i], cubature[i] = np.inf, np.inf, False
+        else:
+            bad_e[i], bad_r[i], cubature[i] = be, br, cub
+
+
+@_jit
+def _quad(M, a0, a1, a2, b0, b1, b2):
+    """a.M.b for a symmetric M (xx, yy, zz, xy, xz, yz)."""
+    return (a0 * (M[0] * b0 + M[3] * b1 + M[4] * b2) + a1 * (M[3] * b0 + M[1] * b1 + M[5] * b2)
+            + a2 * (M[4] * b0 + M[5] * b1 + M[2] * b2))
+
+
+# fmt: off
+@_jit
+def far_coefficients(centroid, normal, area, second_moment, triangles, order, r, e, cubature, gradients,
+                     offset, z, sigma, scale, clearance, out):
+# fmt: on
+    """``links.far_coefficients`` (``links._sampled``) into ``out`` (7, 3, k),
+    or (1, 3, k) without ``gradients``: per link, the emitter's centroid with
+    its second moment, or its triangle's 7-point rule (``cubature``), at the
+    receiver's six poles, with the receiver's second moment when
+    ``gradients``."""
+    ys = np.empty((7, 3))
+    ws = np.empty(7)
+    acc = np.empty((3, 7))
+    clear2 = (clearance * z) ** 2
+    DMD = DMN = DrD = DrN = 0.0
+    for i in range(r.shape[0]):
+        a, b = r[i], e[i]
+        x0, x1, x2 = centroid[a, 0], centroid[a, 1], centroid[a, 2]
+        N0, N1, N2 = normal[a, 0], normal[a, 1], normal[a, 2]
+        n0, n1, n2 = normal[b, 0], normal[b, 1], normal[b, 2]
+        if cubature:
+            t = order[b]
+            nq = 7
+            for q in range(7):
+                u, v = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
+                wgt = 1.0 - u - v
+                for j in range(3):
+                    ys[q, j] = u * triangles[t, 0, j] + v * triangles[t, 1, j] + wgt * triangles[t, 2, j]
+                ws[q] = area[b] * TRIANGLE_W[q]
+        else:
+            nq = 1
+            for j in range(3):
+                ys[0, j] = centroid[b, j]
+            ws[0] = area[b]
+        Nn = N0 * n0 + N1 * n1 + N2 * n2
+        Mr = second_moment[a]
+        M = second_moment[b]
+        NMN = _quad(M, N0, N1, N2, N0, N1, N2)
+        trM = M[0] + M[1] + M[2]
+        NrN = _quad(Mr, N0, N1, N2, N0, N1, N2)
+        trMr = Mr[0] + Mr[1] + Mr[2]
+        acc[:] = 0.0
+        for q in range(nq):
+            D0, D1, D2 = ys[q, 0] - x0, ys[q, 1] - x1, ys[q, 2] - x2
+            dd = D0 * D0 + D1 * D1 + D2 * D2
+            dN = D0 * N0 + D1 * N1 + D2 * N2
+            dn = D0 * n0 + D1 * n1 + D2 * n2
+            if not cubature:
+                DMD = _quad(M, D0, D1, D2, D0, D1, D2)
+                DMN = _quad(M, D0, D1, D2, N0, N1, N2)
+            if gradients:
+                DrD = _quad(Mr, D0, D1, D2, D0, D1, D2)
+                DrN = _quad(Mr, D0, D1, D2, N0, N1, N2)
+            wq = ws[q]
+            for p in range(6):
+                ch = p % 3
+                c, zp, sg = offset[p], z[p], sigma[p]
+                h = dn - c * Nn
+                s2 = dd - 2.0 * c * dN + c * c + max(clear2[p] - h * h, 0.0)
+                s = math.sqrt(s2)
+                ss = sg * s
+                ex = math.exp(-ss) * zp
+                inv = 1.0 / s
+                inv3 = inv * inv * inv
+                v = ex * (1.0 + ss) * inv3
+                f1 = -ex * (3.0 + ss * (3.0 + ss)) * inv3 * inv
+                if not cubature or gradients:
+                    f2 = ex * (12.0 + ss * (12.0 + ss * (5.0 + ss))) * inv3 * inv * inv
+                    inv_s2 = inv * inv
+                    if not cubature:
+                        wMw = (DMD - 2.0 * c * DMN + c * c * NMN) * inv_s2
+                        v += 0.5 * (f2 * wMw + f1 * inv * (trM - wMw))
+                    if gradients:
+                        wMw = (DrD - 2.0 * c * DrN + c * c * NrN) * inv_s2
+                        v += 0.5 * (f2 * wMw + f1 * inv * (trMr - wMw))
+                acc[ch, 0] += wq * v
+                if gradients:
+                    u = wq * f1 * inv
+                    g0, g1, g2 = u * (c * N0 - D0), u * (c * N1 - D1), u * (c * N2 - D2)
+                    acc[ch, 1] += g0
+                    acc[ch, 2] += g1
+                    acc[ch, 3] += g2
+                    acc[ch, 4] += c * g0
+                    acc[ch, 5] += c * g1
+                    acc[ch, 6] += c * g2
+        for ch in range(3):
+            for j in range(7 if gradients else 1):
+                out[j, ch, i] = scale[ch] * acc[ch, j]
+
+
+@_jit
+def gather(recv, emit, rows, E_channels, out, starts):
+    """``evaluate.gather``: adds to ``out`` (n, c, 3) the sum over links of
+    ``rows[:, :, link] * E_channels[:, emit]``; runs of one receiver (from
+    ``starts``, or of length one if ``starts`` is empty) sum in registers."""
+    k, c = recv.shape[0], rows.shape[0]
+    g = starts.shape[0]
+    runs = g if g else k
+    for run in range(runs):
+        lo = starts[run] if g else run
+        hi = (starts[run + 1] if run + 1 < g else k) if g else run + 1
+        a = recv[lo]
+        for j in range(c):
+            for ch in range(3):
+                acc = 0.0
+                for i in range(lo, hi):
+                    acc += rows[j, ch, i] * E_channels[ch, emit[i]]
+                out[a, j, ch] += acc
+
+
+@_jit
+def push_down(parent, centroid, normal, acc, leaf_normal, out):
+    """``evaluate.push_down`` into ``out`` (L, 3): each internal node's sums
+    (value and gradients, about the origin) added down the tree from the root
+    (internal nodes are numbered children first), then evaluated at each
+    leaf's centroid and normal."""
+    L, n = out.shape[0], acc.shape[0]
+    parts = np.zeros((n - L, 7, 3))
+    for node in range(n - 1, L - 1, -1):
+        i = node - L
+        for ch in range(3):
+            const = acc[node, 0, ch]
+            for j in range(3):
+                const -= acc[node, 1 + j, ch] * centroid[node, j] + acc[node, 4 + j, ch] * normal[node, j]
+            parts[i, 0, ch] = const
+            for j in range(1, 7):
+                parts[i, j, ch] = acc[node, j, ch]
+        up = parent[node]
+        if up >= 0:
+            for j in range(7):
+                for ch in range(3):
+                    parts[i, j, ch] += parts[up - L, j, ch]
+    for leaf in range(L):
+        i = parent[leaf] - L
+        for ch in range(3):
+            v = parts[i, 0, ch]
+            for j in range(3):
+                v += parts[i, 1 + j, ch] * centroid[leaf, j] + parts[i, 4 + j, ch] * leaf_normal[leaf, j]
+            out[leaf, ch] = v
+    return out
+
+
+# The Gauss-Legendre rules, flat: rule j is [_GL_START[j], _GL_START[j + 1]).
+_GL_ORDERS = np.array(GL_ORDERS)
+_GL_START = np.concatenate([[0], np.cumsum(_GL_ORDERS)])
+_GL_X = np.concatenate([np.polynomial.legendre.leggauss(p)[0] for p in GL_ORDERS])
+_GL_W = np.concatenate([np.polynomial.legendre.leggauss(p)[1] for p in GL_ORDERS])
+
+
+@_jit
+def _g_integrand(v, S, h, sigma, q0):
+    """``form_factor._g_integrand``."""
+    sh = 2.0 * S * math.sinh(0.5 * v) ** 2
+    delta = sh + q0
+    return (1.0 - h * math.expm1(-sigma * delta) / delta) / (2.0 * h + delta)
+
+
+@_jit
+def _outside_integrand(u, a, h2, sigma, s_near):
+    """``form_factor._outside_integrand``."""
+    ch = math.cosh(u)
+    s = math.sqrt((a * ch) ** 2 + h2)
+    return math.exp(-sigma * (s - s_near)) / (s * ch)
+
+
+@_jit
+def _integrate(lo, hi, strip, tol, g_form, p0, p1, p2, p3, margin, orders_log):
+    """``form_factor._integrate`` on one range: the cheapest Gauss-Legendre
+    order that meets ``tol`` for an integrand analytic in ``|Im| < strip``,
+    else segments of the highest."""
+    length = hi - lo
+    if not length > 0.0:
+        return 0.0
+    b = 2.0 * margin * strip / length
+    need = math.log(1.0 / tol) / (2.0 * math.log(b + math.sqrt(b * b + 1.0)))
+    j = 0
+    while j < _GL_ORDERS.shape[0] and _GL_ORDERS[j] < need:
+        j += 1
+    n_seg = 1
+    if j == _GL_ORDERS.shape[0]:
+        j -= 1
+        rho = math.exp(orders_log / (2.0 * _GL_ORDERS[j]))
+        b_max = 0.5 * (rho - 1.0 / rho)
+        n_seg = math.ceil(length * b_max / (2.0 * margin * strip))
+    seg = length / n_seg
+    total = 0.0
+    for k in range(n_seg):
+        mid = lo + (k + 0.5) * seg
+        acc = 0.0
+        for q in range(_GL_START[j], _GL_START[j + 1]):
+            x = _GL_X[q] * (0.5 * seg) + mid
+            if g_form:
+                acc += _GL_W[q] * _g_integrand(x, p0, p1, p2, p3)
+            else:
+                acc += _GL_W[q] * _outside_integrand(x, p0, p1, p2, p3)
+        total += acc * (0.5 * seg)
+    return total
+
+
+@_jit
+def _narrow_strip(c, lo, hi):
+    """``form_factor._narrow_strip``."""
+    x0 = 0.0 if (lo <= 0.0 and hi >= 0.0) else min(abs(lo), abs(hi))
+    return math.acos(min(max(c / math.cosh(x0), 0.0), 1.0))
+
+
+@_jit
+def _edge(lo, hi, beta, tol, expo, c, cut, g_form, p0, p1, p2, p3, margin):
+    """``form_factor._edge_ranges`` and ``_integrate`` for one edge: one
+    range, or with ``expo`` the zones where the exponential narrows the
+    strip, up to the cutoff. Returns the integral and the cut-off ranges
+    (beyond -cut and beyond cut; empty when hi <= lo)."""
+    log_tol = math.log(1.0 / tol)
+    if not expo:
+        return _integrate(lo, hi, beta, tol, g_form, p0, p1, p2, p3, margin, log_tol), 0.0, 0.0, 0.0, 0.0
+    x_n = min(math.acosh(max(2.0 * c, 1.0)), cut)
+    total = 0.0
+    for a, b in ((-cut, -x_n), (-x_n, x_n), (x_n, cut)):
+        zlo, zhi = max(lo, a), min(hi, b)
+        if zhi > zlo:
+            strip = min(beta, _narrow_strip(c, zlo, zhi))
+            total += _integrate(zlo, zhi, strip, tol, g_form, p0, p1, p2, p3, margin, log_tol)
+    return total, lo, min(hi, -cut), max(lo, cut), hi
+
+
+# fmt: off
+@_jit
+def form_factor(triangles, tri_index, points, point_index, normals, offset, z, sigma, scale, tol, clearance,
+                degenerate_ratio, decay_cutoff, growth, margin, out):
+# fmt: on
+    """``form_factor.form_factor`` (``_pole_integrals``) for pairs i of
+    triangle ``triangles[tri_index[i]]`` and receiver ``points[point_index[i]]``
+    with normal ``normals[point_index[i]]`` (rows that are not unit, such as
+    degenerate leaves', taken as +z), mm, into ``out`` (3, k)."""
+    V = np.empty((3, 3))
+    E = np.empty((3, 3))
+    u = np.empty((3, 3))
+    m_in = np.empty((3, 3))
+    Lk = np.empty(3)
+    R0 = np.empty(3)
+    RN = np.empty(3)
+    T0 = np.empty(3)
+    TN = np.empty(3)
+    R = np.empty(3)
+    t1 = np.empty(3)
+    I = np.empty(6)
+    for i in range(tri_index.shape[0]):
+        t, o = tri_index[i], point_index[i]
+        x0, x1, x2 = points[o, 0], points[o, 1], points[o, 2]
+        N0, N1, N2 = normals[o, 0], normals[o, 1], normals[o, 2]
+        length = math.sqrt(N0 * N0 + N1 * N1 + N2 * N2)
+        if length > 0.5:
+            N0, N1, N2 = N0 / length, N1 / length, N2 / length
+        else:
+            N0, N1, N2 = 0.0, 0.0, 1.0
+        for k in range(3):
+            for j in range(3):
+                V[k, j] = triangles[t, k, j]
+        for k in range(3):
+            for j in range(3):
+                E[k, j] = V[(k + 1) % 3, j] - V[k, j]
+            Lk[k] = math.sqrt(E[k, 0] ** 2 + E[k, 1] ** 2 + E[k, 2] ** 2)
+        a0, a1, a2 = E[0, 0], E[0, 1], E[0, 2]
+        b0, b1, b2 = V[2, 0] - V[0, 0], V[2, 1] - V[0, 1], V[2, 2] - V[0, 2]
+        c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+        area2 = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        diam = max(Lk[0], Lk[1], Lk[2])
+        deg = area2 <= degenerate_ratio * diam * diam or diam == 0.0
+        area = 0.5 * area2
+        if not deg:
+            c0, c1, c2 = c0 / area2, c1 / area2, c2 / area2
+        for k in range(3):
+            inv = 1.0 / Lk[k] if Lk[k] > 0 else 1.0
+            for j in range(3):
+                u[k, j] = E[k, j] * inv
+            m_in[k, 0] = c1 * u[k, 2] - c2 * u[k, 1]
+            m_in[k, 1] = c2 * u[k, 0] - c0 * u[k, 2]
+            m_in[k, 2] = c0 * u[k, 1] - c1 * u[k, 0]
+            w0, w1, w2 = V[k, 0] - x0, V[k, 1] - x1, V[k, 2] - x2
+            R0[k] = -(m_in[k, 0] * w0 + m_in[k, 1] * w1 + m_in[k, 2] * w2)
+            RN[k] = m_in[k, 0] * N0 + m_in[k, 1] * N1 + m_in[k, 2] * N2
+            T0[k] = u[k, 0] * w0 + u[k, 1] * w1 + u[k, 2] * w2
+            TN[k] = -(u[k, 0] * N0 + u[k, 1] * N1 + u[k, 2] * N2)
+        H0 = -(c0 * (V[0, 0] - x0) + c1 * (V[0, 1] - x1) + c2 * (V[0, 2] - x2))
+        HN = c0 * N0 + c1 * N1 + c2 * N2
+        for p in range(6):
+            c, zp, sg = offset[p], z[p], sigma[p]
+            if deg:
+                d0 = (V[0, 0] + V[1, 0] + V[2, 0]) / 3.0 - (x0 + c * N0)
+                d1 = (V[0, 1] + V[1, 1] + V[2, 1]) / 3.0 - (x1 + c * N1)
+                d2 = (V[0, 2] + V[1, 2] + V[2, 2]) / 3.0 - (x2 + c * N2)
+                s = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), clearance * zp)
+                I[p] = area * _pole_term(s, zp, sg)
+                continue
+            h_true = H0 + HN * c
+            h = max(abs(h_true), clearance * zp)
+            inside = True
+            rho2 = np.inf
+            for k in range(3):
+                R[k] = R0[k] + RN[k] * c
+                t1[k] = T0[k] + TN[k] * c
+                inside = inside and R[k] >= 0.0
+                tn = min(max(t1[k], 0.0), t1[k] + Lk[k])
+                rho2 = min(rho2, R[k] * R[k] + tn * tn)
+            if inside:
+                rho2 = 0.0
+            s_near = math.sqrt(rho2 + h * h)
+            eta = diam / s_near
+            far = 0.5 * (eta + sg * diam)
+            far3 = far * far * far
+            if 0.1 * far3 * far3 <= tol:
+                total = 0.0
+                for q in range(7):
+                    ba, bb = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
+                    bc = 1.0 - ba - bb
+                    q0 = ba * V[0, 0] + bb * V[1, 0] + bc * V[2, 0] - x0
+                    q1 = ba * V[0, 1] + bb * V[1, 1] + bc * V[2, 1] - x1
+                    q2 = ba * V[0, 2] + bb * V[1, 2] + bc * V[2, 2] - x2
+                    s2 = q0 * q0 + q1 * q1 + q2 * q2 - 2.0 * c * (q0 * N0 + q1 * N1 + q2 * N2) + c * c
+                    s2 += h * h - h_true * h_true
+                    total += TRIANGLE_W[q] * _pole_term(math.sqrt(s2), zp, sg)
+                I[p] = area * total
+                continue
+            if inside:
+                tol_e = tol
+            else:
+                spread = 2.0 * min(math.pi, diam / math.sqrt(rho2)) * s_near * s_near / area
+                tol_e = tol / (1.0 + spread)
+            g_form = inside or (rho2 <= h * h and sg * (s_near - h) <= 3.0)
+            total = 0.0
+            if g_form:
+                expo = sg * h > growth or sg * (diam + h) > decay_cutoff
+                for k in range(3):
+                    Rk = R[k]
+                    S = math.sqrt(Rk * Rk + h * h)
+                    q0 = Rk * Rk / (S + h)
+                    if not q0 > 0.0:
+                        continue
+                    v1 = math.asinh(t1[k] / S)
+                    v2 = math.asinh((t1[k] + Lk[k]) / S)
+                    beta = math.acos(-h / S)
+                    cc, cut = 0.0, np.inf
+                    if expo:
+                        cc = (h - growth / sg) / S
+                        cut = math.acosh(max((h + decay_cutoff / sg) / S, 1.0))
+                    part, la, ha, lb, hb = _edge(v1, v2, beta, tol_e, expo, cc, cut, True, S, h, sg, q0, margin)
+                    total += Rk * part
+                    for ta, tb in ((la, ha), (lb, hb)):
+                        if tb > ta:
+                            total += math.atan(S * math.sinh(tb) / Rk) - math.atan(S * math.sinh(ta) / Rk)
+                I[p] = zp * math.exp(-sg * h) / h * total
+            else:
+                expo = sg * (s_near - h) > growth or sg * diam > decay_cutoff
+                for k in range(3):
+                    a = abs(R[k])
+                    if not a > 0.0:
+                        continue
+                    u1 = math.asinh(t1[k] / a)
+                    u2 = math.asinh((t1[k] + Lk[k]) / a)
+                    cc, cut = 0.0, np.inf
+                    if expo:
+                        reach = math.sqrt(max((s_near + decay_cutoff / sg) ** 2 - h * h, 0.0))
+                        cut = math.acosh(max(reach / a, 1.0))
+                        cc = math.sqrt(max(max(s_near - growth / sg, 0.0) ** 2 - h * h, 0.0)) / a
+                    part = _edge(u1, u2, 0.5 * math.pi, tol_e, expo, cc, cut, False, a, h * h, sg, s_near, margin)[0]
+                    total += part if R[k] > 0 else -part
+                I[p] = -zp * math.exp(-sg * s_near) * total
+        for ch in range(3):
+            out[ch, i] = scale[ch] * (I[ch] + I[ch + 3])
+    return out
+
+
+@_jit
+def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children):
+    """One round of ``links.refine`` after the oracle's test: the accepted
+    links (receivers, emitters, cubature), the leaf pairs that become near
+    links, and the next round's candidates, each failing link opening the
+    larger of its nodes that is over budget and can open."""
+    k = r.shape[0]
+    n_far = n_near = n_next = 0
+    for i in range(k):
+        ok = bad_e[i] <= 1.0 and bad_r[i] <= 1.0
+        if ok:
+            n_far += 1
+        elif is_leaf[r[i]] and is_leaf[e[i]]:
+            n_near += 1
+        else:
+            n_next += max(child_ptr[r[i] + 1] - child_ptr[r[i]], child_ptr[e[i] + 1] - child_ptr[e[i]])
+    far_r, far_e, far_c = np.empty(n_far, np.int64), np.empty(n_far, np.int64), np.empty(n_far, np.bool_)
+    near_r, near_e = np.empty(n_near, np.int64), np.empty(n_near, np.int64)
+    next_r, next_e = np.empty(n_next, np.int64), np.empty(n_next, np.int64)
+    a = b = c = 0
+    for i in range(k):
+        ri, ei = r[i], e[i]
+        if bad_e[i] <= 1.0 and bad_r[i] <= 1.0:
+            far_r[a], far_e[a], far_c[a] = ri, ei, cubature[i]
+            a += 1
+            continue
+        if is_leaf[ri] and is_leaf[ei]:
+            near_r[b], near_e[b] = ri, ei
+            b += 1
+            continue
+        size_e = -1.0 if (is_leaf[ei] or bad_e[i] <= 1.0) else radius[ei]
+        size_r = -1.0 if (is_leaf[ri] or bad_r[i] <= 1.0) else radius[ri]
+        if size_e >= size_r:
+            for j in range(child_ptr[ei], child_ptr[ei + 1]):
+                next_r[c], next_e[c] = ri, children[j]
+                c += 1
+        else:
+            for j in range(child_ptr[ri], child_ptr[ri + 1]):
+                next_r[c], next_e[c] = children[j], ei
+                c += 1
+    return far_r, far_e, far_c, near_r, near_e, next_r[:c], next_e[:c]
+
+
+@_jit
+def counting_order(key, n_keys):
+    """The stable order that sorts ``key`` (k,) of values in [0, n_keys)
+    (a counting sort: ``links.arrange``'s argsort in one pass)."""
+    start = np.zeros(n_keys + 1, np.int64)
+    for x in key:
+        start[x + 1] += 1
+    for j in range(n_keys):
+        start[j + 1] += start[j]
+    order = np.empty(key.shape[0], np.int64)
+    for i in range(key.shape[0]):
+        order[start[key[i]]] = i
+        start[key[i]] += 1
+    return order
+
+
+@_jit
+def _shape_change(corners, at_now, hist, at_then, c_now, c_then):
+    """``links._corner_change`` for one near link: the largest change of its
+    emitter corners' distances and heights from the receiver, and of its
+    edges. ``c_now``, ``c_then`` (7,): the receiver's components."""
+    worst = 0.0
+    u1 = np.empty((3, 3))
+    u0 = np.empty((3, 3))
+    for j in range(3):
+        for i in range(3):
+            u1[j, i] = corners[3 * j + i, at_now] - c_now[i]
+            u0[j, i] = hist[3 * j + i, at_then] - c_then[i]
+    for j in range(3):
+        k = (j + 1) % 3
+        d1 = math.sqrt(u1[j, 0] ** 2 + u1[j, 1] ** 2 + u1[j, 2] ** 2)
+        d0 = math.sqrt(u0[j, 0] ** 2 + u0[j, 1] ** 2 + u0[j, 2] ** 2)
+        g1 = math.sqrt((u1[k, 0] - u1[j, 0]) ** 2 + (u1[k, 1] - u1[j, 1]) ** 2 + (u1[k, 2] - u1[j, 2]) ** 2)
+        g0 = math.sqrt((u0[k, 0] - u0[j, 0]) ** 2 + (u0[k, 1] - u0[j, 1]) ** 2 + (u0[k, 2] - u0[j, 2]) ** 2)
+        h1 = c_now[3] * u1[j, 0] + c_now[4] * u1[j, 1] + c_now[5] * u1[j, 2]
+        h0 = c_then[3] * u0[j, 0] + c_then[4] * u0[j, 1] + c_then[5] * u0[j, 2]
+        worst = max(worst, abs(d1 - d0), abs(g1 - g0), abs(h1 - h0))
+    return worst
+
+
+@_jit
+def _invariants(x, y, inv, at):
+    """Into ``inv[at:at + 6]``: what a rigid motion of two nodes keeps (their
+    distance, each normal against their offset, the normals against each
+    other, and their radii), from their components x, y (7,)."""
+    d0, d1, d2 = x[0] - y[0], x[1] - y[1], x[2] - y[2]
+    inv[at] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    inv[at + 1] = x[3] * d0 + x[4] * d1 + x[5] * d2
+    inv[at + 2] = y[3] * d0 + y[4] * d1 + y[5] * d2
+    inv[at + 3] = x[3] * y[3] + x[4] * y[4] + x[5] * y[5]
+    inv[at + 4] = x[6]
+    inv[at + 5] = y[6]
+
+
+# fmt: off
+@_jit
+def staleness(reach, motion, radius, centroid, r, e, epoch, idx, one_from, near_from, now, then, corners,
+              hist_corners, z_r, z_v, sigma, limit, out):
+# fmt: on
+    """``SubsurfaceSolver._staleness``: ``links.staleness`` of each link,
+    and for links with one coefficient (at positions ``idx[i]`` (or i if
+    ``idx`` is empty) from ``one_from`` on; near links from ``near_from``)
+    that it finds stale, ``links.relative_staleness`` instead. ``reach``
+    (n,): each node's largest motion over the history's rows times the
+    kernel's largest log-derivative; ``now`` (7, n), ``then`` (7, rows n):
+    node components (``links.components``); ``corners`` (9, L),
+    ``hist_corners`` (9, rows L): leaf triangles."""
+    n, L = radius.shape[0], corners.shape[1]
+    c_now = np.empty(7)
+    c_then = np.empty(7)
+    o_now = np.empty(7)
+    o_then = np.empty(7)
+    inv = np.empty(12)
+    for i in range(r.shape[0]):
+        a, b = r[i], e[i]
+        score = reach[a] + reach[b]
+        if score > limit:
+            row = np.int64(epoch[i])
+            m = motion[row, a] + motion[row, b]
+            score = (3.0 / (radius[a] + radius[b] + z_r) + sigma) * m
+            if score > limit:
+                d = math.sqrt((centroid[a, 0] - centroid[b, 0]) ** 2 + (centroid[a, 1] - centroid[b, 1]) ** 2
+                              + (centroid[a, 2] - centroid[b, 2]) ** 2)
+                score = (3.0 / max(d, radius[a] + radius[b] + z_r) + sigma) * m
+            position = idx[i] if idx.shape[0] else i
+            if score > limit and position >= one_from:
+                for j in range(7):
+                    c_now[j], c_then[j] = now[j, a], then[j, row * n + a]
+                    o_now[j], o_then[j] = now[j, b], then[j, row * n + b]
+                _invariants(c_now, o_now, inv, 0)
+                _invariants(c_then, o_then, inv, 6)
+                scale = max(inv[0], inv[4] + inv[5] + z_r)
+                m = abs(inv[0] - inv[6]) + abs(inv[4] - inv[10]) + abs(inv[5] - inv[11])
+                m += z_v * ((abs(inv[1] - inv[7]) + abs(inv[2] - inv[8])) / scale + abs(inv[3] - inv[9]))
+                if position >= near_from:
+                    m += _shape_change(corners, b, hist_corners, row * L + b, c_now, c_then)
+                score = (3.0 / scale + sigma) * m
+        out[i] = score
+    return out

@@ -1,0 +1,144 @@
+"""The compiled kernels (``addon.solver.compiled``, numba) against the numpy
+code they stand in for, on the same inputs. The numpy code is itself tested
+against independent references in the other modules (and the whole solver
+suite runs on it too, in the bpy 4.2 environment, which has no numba)."""
+
+import numpy as np
+import pytest
+
+import addon.solver.links as lk
+from addon.solver import Material, SubsurfaceSolver, compiled, form_factor
+from addon.solver.evaluate import gather, push_down
+from addon.solver.hierarchy import node_geometry
+from addon.solver.hierarchy_clusters import build_cluster_tree
+
+from .configs import near_field
+from .meshes import ball, sun
+
+pytestmark = pytest.mark.skipif(
+    not compiled.ENABLED, reason="numba is not importable here (or WAXWORK_NUMPY_ONLY is set): only the numpy code runs"
+)
+
+MARBLE = Material.preset("marble")
+
+
+def both(monkeypatch, fn, *args):
+    """``fn(*args)`` with the compiled kernels, then with the numpy code."""
+    out = fn(*args)
+    monkeypatch.setattr(compiled, "ENABLED", False)
+    try:
+        return out, fn(*args)
+    finally:
+        monkeypatch.setattr(compiled, "ENABLED", True)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    v, f = ball(4)
+    tree = build_cluster_tree(v, f)
+    return v, f, tree, node_geometry(tree, v[f])
+
+
+def test_refinement_chooses_the_same_links(monkeypatch, scene):
+    """The oracle's decisions, and so the link sets, are the numpy code's
+    (which computes them in single precision: a pair exactly on the budget
+    could go either way, and none does here)."""
+    _, _, tree, g = scene
+    oracle = lk.Oracle.from_tolerance(0.1)
+    a, b = both(monkeypatch, lambda: lk.refine(tree, g, MARBLE, oracle))
+    for x, y in ((a[0], b[0]), (a[2], b[2])):
+        assert x.shape == y.shape and x.shape[0] > 1000
+        assert np.array_equal(x[np.lexsort(x.T)], y[np.lexsort(y.T)])
+    order_a, order_b = np.lexsort(a[0].T), np.lexsort(b[0].T)
+    assert np.array_equal(a[1][order_a], b[1][order_b])
+    assert a[3] == b[3]
+
+
+def test_far_coefficients_match(monkeypatch, scene):
+    """Every far-link rule: point or 7-point emitter, with gradients or the
+    value only."""
+    v, f, tree, g = scene
+    far, _, _, _ = lk.refine(tree, g, MARBLE, lk.Oracle.from_tolerance(0.1))
+    rng = np.random.default_rng(0)
+    pick = far[rng.choice(far.shape[0], 4000, replace=False)]
+    leaf_emitters = pick[tree.is_leaf[pick[:, 1]]]
+    for r, e, cubature in ((pick[:, 0], pick[:, 1], False), (leaf_emitters[:, 0], leaf_emitters[:, 1], True)):
+        for gradients in (True, False):
+            a, b = both(monkeypatch, lk.far_coefficients, tree, g, v[f], r, e, cubature, MARBLE, gradients)
+            assert np.all(np.isfinite(a)) and np.abs(a).max() > 0
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max())
+
+
+def test_form_factors_match(monkeypatch):
+    """Near-field configurations of every kind (``configs.near_field``):
+    each is within its tolerance of the converged value, so the two are
+    close (the quadratures differ: measured within 3e-4 at tolerance 1e-4)."""
+    tri, x, N = near_field(np.random.default_rng(5), 3000)
+    a, b = both(monkeypatch, lambda: form_factor(tri, x, N, MARBLE, 1.0, 1e-4))
+    assert np.all(np.isfinite(a)) and np.all(a >= 0)
+    big = b > 1e-12 * b.max()
+    assert np.abs(a[big] / b[big] - 1).max() < 5e-3
+    assert np.median(np.abs(a[big] / b[big] - 1)) < 1e-5
+
+
+@pytest.mark.parametrize("c", [1, 7])
+def test_gather_matches(monkeypatch, c):
+    """Sorted (runs of one receiver) and unsorted."""
+    rng = np.random.default_rng(3)
+    n, k = 50, 5000
+    recv, emit = np.sort(rng.integers(0, n, k)), rng.integers(0, n, k)
+    rows = rng.random((c, 3, k)).astype(np.float32)
+    E = rng.random((3, n)).astype(np.float32)
+    starts = np.flatnonzero(np.r_[True, recv[1:] != recv[:-1]])
+    for s in (starts, None):
+        a, b = both(monkeypatch, lambda s: gather(recv, emit, rows, E, np.zeros((n, c, 3)), s), s)
+        np.testing.assert_allclose(a, b, rtol=1e-5)
+
+
+def test_push_down_matches(monkeypatch, scene):
+    _, _, tree, g = scene
+    acc = np.random.default_rng(1).normal(size=(tree.n_nodes, 7, 3))
+    a, b = both(monkeypatch, lambda: push_down(tree, g, acc, g.normal[: tree.n_leaves]))
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_staleness_matches(monkeypatch):
+    """The incremental mode's staleness scores after a pose (single
+    precision components in both)."""
+    v, f = ball(4)
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    s.face_radiosity(sun(v, f))
+    bent = v.copy()
+    top = v[:, 2] > 20
+    bent[top, 0] += 0.05 * (v[top, 2] - 20)
+    s.update_geometry(bent)
+    links = s._links[0]
+    motion = s._history.motion(s.geom, s.material)
+    a, b = both(monkeypatch, lambda: s._staleness(links, motion, 0.01))
+    limit = 0.01
+    assert 0 < np.count_nonzero(a > limit) < a.size
+    np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
+    some = np.arange(0, a.size, 7)
+    c, d = both(monkeypatch, lambda: s._staleness(links, motion, limit, some))
+    np.testing.assert_allclose(c, a[some], rtol=1e-12)
+    np.testing.assert_allclose(d, b[some], rtol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["render", "incremental", "on-the-fly"])
+def test_solver_matches(monkeypatch, mode):
+    """The whole solve, first and after a deformation: the same links, and
+    near-link form factors that differ within their tolerance (1e-3 at the
+    default tolerance; measured 1.5e-4 apart in B)."""
+    v, f = ball(3)
+    E = sun(v, f)
+    w = v * np.array([1.0, 1.0, 1.1])
+
+    def solve():
+        s = SubsurfaceSolver(v, f, MARBLE, mode=mode)
+        first = s.face_radiosity(E)
+        s.update_geometry(w)
+        return first, s.face_radiosity(E)
+
+    a, b = both(monkeypatch, solve)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-3)
