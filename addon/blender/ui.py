@@ -3,6 +3,7 @@ operators and the figures of the last solve."""
 
 import bpy
 
+from ..solver import compiled
 from . import names
 from .runtime import RUNTIME
 
@@ -120,6 +121,8 @@ class MATERIAL_PT_waxwork_stats(WaxworkPanel, bpy.types.Panel):
         col.label(text=f"Lights and shadows: {stats['ms_irradiance']:.1f} ms")
         col.label(text=f"Read and write: {stats['ms_overhead']:.1f} ms")
         col.label(text=f"Solves: {state.solves}")
+        # The per-link loops run compiled only where numba is installed in Blender's Python.
+        col.label(text="Kernels: compiled (numba)" if compiled.ENABLED else "Kernels: numpy (no numba)")
 
 
 classes = (

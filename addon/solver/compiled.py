@@ -1,6 +1,7 @@
 """Compiled per-link kernels (numba), used in place of the numpy code when
-numba can be imported: the oracle's test, far-link coefficients, the gather
-and the push-down, one link (or node) at a time in a loop.
+numba can be imported: the oracle's test and the refinement rounds, far and
+near coefficients, the gather, the push-down and the incremental staleness,
+one link (or node) at a time in a loop.
 
 Each kernel computes what its numpy counterpart computes, named in its
 docstring; the numpy code stays the reference and the fallback (a Blender
@@ -24,7 +25,7 @@ try:
     if os.environ.get("WAXWORK_NUMPY_ONLY"):
         raise ImportError("WAXWORK_NUMPY_ONLY is set")
     import numba
-except ImportError:
+except Exception:  # absent, or unusable here (numba refuses numpy versions it does not know)
     numba = None
 
 ENABLED = numba is not None
@@ -50,6 +51,8 @@ def parallel_map(func, n, chunk=CHUNK):
 
 
 def _jit(fn):
+    """numba's ``njit``, cached on disk and releasing the GIL; ``fn`` itself
+    without numba (then unused)."""
     if numba is None:
         return fn
     return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
@@ -57,6 +60,7 @@ def _jit(fn):
 
 @_jit
 def _pole_term(s, z, sigma):
+    """``dipole.pole_term``."""
     ss = sigma * s
     return z * (1.0 + ss) * math.exp(-ss) / (s * s * s)
 
@@ -653,3 +657,48 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, idx, one_from, near_
                 score = (3.0 / scale + sigma) * m
         out[i] = score
     return out
+
+
+@_jit
+def rasterize_depth(x, y, q, corners, res, perspective, buf):
+    """``irradiance._rasterize_depth`` into ``buf`` (res * res,) float32, +inf
+    where nothing covers: per triangle, the texels of its bounding box whose
+    centres it covers, and the texel under its centroid."""
+    for t in range(corners.shape[1]):
+        i0, i1, i2 = corners[0, t], corners[1, t], corners[2, t]
+        x0, x1, x2 = x[i0], x[i1], x[i2]
+        y0, y1, y2 = y[i0], y[i1], y[i2]
+        q0, q1, q2 = q[i0], q[i1], q[i2]
+        det = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+        if abs(det) > 1e-12:
+            inv = 1.0 / det
+            A1, B1 = (y2 - y0) * inv, (x0 - x2) * inv
+            A2, B2 = (y0 - y1) * inv, (x1 - x0) * inv
+            C1, C2 = -(A1 * x0 + B1 * y0), -(A2 * x0 + B2 * y0)
+            dq1, dq2 = q1 - q0, q2 - q0
+            Aq, Bq, Cq = A1 * dq1 + A2 * dq2, B1 * dq1 + B2 * dq2, q0 + C1 * dq1 + C2 * dq2
+            lo_x = int(min(max(math.ceil(min(x0, x1, x2) - 0.5), 0), res))
+            lo_y = int(min(max(math.ceil(min(y0, y1, y2) - 0.5), 0), res))
+            hi_x = int(min(max(math.floor(max(x0, x1, x2) - 0.5), -1), res - 1))
+            hi_y = int(min(max(math.floor(max(y0, y1, y2) - 0.5), -1), res - 1))
+            for iy in range(lo_y, hi_y + 1):
+                py = iy + 0.5
+                for ix in range(lo_x, hi_x + 1):
+                    px = ix + 0.5
+                    l1 = A1 * px + B1 * py + C1
+                    l2 = A2 * px + B2 * py + C2
+                    if l1 >= -1e-6 and l2 >= -1e-6 and l1 + l2 <= 1.0 + 1e-6:
+                        value = Aq * px + Bq * py + Cq
+                        depth = 1.0 / value if perspective else value
+                        k = iy * res + ix
+                        if depth < buf[k]:
+                            buf[k] = depth
+        cx = math.floor((x0 + x1 + x2) / 3.0)
+        cy = math.floor((y0 + y1 + y2) / 3.0)
+        if 0 <= cx < res and 0 <= cy < res:
+            centre = (q0 + q1 + q2) / 3.0
+            depth = 1.0 / centre if perspective else centre
+            k = int(cy) * res + int(cx)
+            if depth < buf[k]:
+                buf[k] = depth
+    return buf

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import compiled
 from .fresnel import F_t
 from .mesh import DEGENERATE_AREA
 
@@ -324,6 +325,9 @@ def _rasterize_depth(x, y, q, corners, res, perspective):
     slower (63K triangles, numpy 2.5).
     """
     x, y, q = (np.asarray(a, dtype=np.float32) for a in (x, y, q))
+    if compiled.ENABLED:
+        buf = np.full(res * res, np.inf, dtype=np.float32)
+        return compiled.rasterize_depth(x, y, q, np.asarray(corners, np.int64), res, perspective, buf).reshape(res, res)
     x0, x1, x2 = np.take(x, corners)
     y0, y1, y2 = np.take(y, corners)
     q0, q1, q2 = np.take(q, corners)

@@ -142,3 +142,21 @@ def test_solver_matches(monkeypatch, mode):
     a, b = both(monkeypatch, solve)
     for x, y in zip(a, b, strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-3)
+
+
+@pytest.mark.parametrize("perspective", [False, True])
+def test_shadow_map_rasterizer_matches(monkeypatch, perspective):
+    """A random triangle soup, small and large triangles, some off the map."""
+    from addon.solver.irradiance import _rasterize_depth
+
+    rng = np.random.default_rng(2)
+    res, V, T = 64, 600, 400
+    x, y = rng.uniform(-8, 72, V), rng.uniform(-8, 72, V)
+    q = rng.uniform(1.0, 5.0, V)
+    corners = rng.integers(0, V, (3, T))
+    corners[:, : T // 2] = np.arange(3 * (T // 2)).reshape(3, -1) % V  # some small, neighbouring ones
+    a, b = both(monkeypatch, _rasterize_depth, x, y, q, corners, res, perspective)
+    covered = np.isfinite(b)
+    assert covered.mean() > 0.5
+    assert np.array_equal(np.isfinite(a), covered)
+    np.testing.assert_allclose(a[covered], b[covered], rtol=1e-5)
