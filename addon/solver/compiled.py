@@ -309,23 +309,23 @@ def _outside_integrand(u, a, h2, sigma, s_near):
 
 
 @_jit
-def _integrate(lo, hi, strip, tol, g_form, p0, p1, p2, p3, margin, orders_log):
+def _integrate(lo, hi, strip, log_tol, g_form, p0, p1, p2, p3, margin):
     """``form_factor._integrate`` on one range: the cheapest Gauss-Legendre
-    order that meets ``tol`` for an integrand analytic in ``|Im| < strip``,
-    else segments of the highest."""
+    order that meets ``tol`` (``log_tol = log(1 / tol)``) for an integrand
+    analytic in ``|Im| < strip``, else segments of the highest
+    (``log(b + sqrt(b^2 + 1))`` is ``asinh(b)``)."""
     length = hi - lo
     if not length > 0.0:
         return 0.0
     b = 2.0 * margin * strip / length
-    need = math.log(1.0 / tol) / (2.0 * math.log(b + math.sqrt(b * b + 1.0)))
+    need = log_tol / (2.0 * math.asinh(b))
     j = 0
     while j < _GL_ORDERS.shape[0] and _GL_ORDERS[j] < need:
         j += 1
     n_seg = 1
     if j == _GL_ORDERS.shape[0]:
         j -= 1
-        rho = math.exp(orders_log / (2.0 * _GL_ORDERS[j]))
-        b_max = 0.5 * (rho - 1.0 / rho)
+        b_max = math.sinh(log_tol / (2.0 * _GL_ORDERS[j]))
         n_seg = math.ceil(length * b_max / (2.0 * margin * strip))
     seg = length / n_seg
     total = 0.0
@@ -350,21 +350,20 @@ def _narrow_strip(c, lo, hi):
 
 
 @_jit
-def _edge(lo, hi, beta, tol, expo, c, cut, g_form, p0, p1, p2, p3, margin):
+def _edge(lo, hi, beta, log_tol, expo, c, cut, g_form, p0, p1, p2, p3, margin):
     """``form_factor._edge_ranges`` and ``_integrate`` for one edge: one
     range, or with ``expo`` the zones where the exponential narrows the
     strip, up to the cutoff. Returns the integral and the cut-off ranges
     (beyond -cut and beyond cut; empty when hi <= lo)."""
-    log_tol = math.log(1.0 / tol)
     if not expo:
-        return _integrate(lo, hi, beta, tol, g_form, p0, p1, p2, p3, margin, log_tol), 0.0, 0.0, 0.0, 0.0
+        return _integrate(lo, hi, beta, log_tol, g_form, p0, p1, p2, p3, margin), 0.0, 0.0, 0.0, 0.0
     x_n = min(math.acosh(max(2.0 * c, 1.0)), cut)
     total = 0.0
     for a, b in ((-cut, -x_n), (-x_n, x_n), (x_n, cut)):
         zlo, zhi = max(lo, a), min(hi, b)
         if zhi > zlo:
             strip = min(beta, _narrow_strip(c, zlo, zhi))
-            total += _integrate(zlo, zhi, strip, tol, g_form, p0, p1, p2, p3, margin, log_tol)
+            total += _integrate(zlo, zhi, strip, log_tol, g_form, p0, p1, p2, p3, margin)
     return total, lo, min(hi, -cut), max(lo, cut), hi
 
 
@@ -471,6 +470,7 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
             else:
                 spread = 2.0 * min(math.pi, diam / math.sqrt(rho2)) * s_near * s_near / area
                 tol_e = tol / (1.0 + spread)
+            log_tol = math.log(1.0 / tol_e)
             g_form = inside or (rho2 <= h * h and sg * (s_near - h) <= 3.0)
             total = 0.0
             if g_form:
@@ -488,7 +488,7 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                     if expo:
                         cc = (h - growth / sg) / S
                         cut = math.acosh(max((h + decay_cutoff / sg) / S, 1.0))
-                    part, la, ha, lb, hb = _edge(v1, v2, beta, tol_e, expo, cc, cut, True, S, h, sg, q0, margin)
+                    part, la, ha, lb, hb = _edge(v1, v2, beta, log_tol, expo, cc, cut, True, S, h, sg, q0, margin)
                     total += Rk * part
                     for ta, tb in ((la, ha), (lb, hb)):
                         if tb > ta:
@@ -507,7 +507,7 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                         reach = math.sqrt(max((s_near + decay_cutoff / sg) ** 2 - h * h, 0.0))
                         cut = math.acosh(max(reach / a, 1.0))
                         cc = math.sqrt(max(max(s_near - growth / sg, 0.0) ** 2 - h * h, 0.0)) / a
-                    part = _edge(u1, u2, 0.5 * math.pi, tol_e, expo, cc, cut, False, a, h * h, sg, s_near, margin)[0]
+                    part = _edge(u1, u2, 0.5 * math.pi, log_tol, expo, cc, cut, False, a, h * h, sg, s_near, margin)[0]
                     total += part if R[k] > 0 else -part
                 I[p] = -zp * math.exp(-sg * s_near) * total
         for ch in range(3):

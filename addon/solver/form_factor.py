@@ -124,9 +124,6 @@ def form_factor(triangles, points, normals, material, mm_per_unit=1.0, tolerance
     if not (0 < tolerance < 1):
         raise ValueError(f"tolerance must be in (0, 1), got {tolerance}")
     m = triangles.shape[0]
-    F = np.zeros((m, 3))
-    offset, z, sigma_tr = pole_offsets(material)
-    scale = material.alpha_prime / (4.0 * np.pi)
     if compiled.ENABLED:
         every, out = np.arange(m), np.empty((3, m))
 
@@ -136,6 +133,9 @@ def form_factor(triangles, points, normals, material, mm_per_unit=1.0, tolerance
 
         compiled.parallel_map(part, m, compiled.CHUNK // 8)
         return out.T
+    F = np.zeros((m, 3))
+    offset, z, sigma_tr = pole_offsets(material)
+    scale = material.alpha_prime / (4.0 * np.pi)
 
     def run(lo, hi):
         I = _pole_integrals(triangles[lo:hi], points[lo:hi], normals[lo:hi], offset, z, sigma_tr, tolerance)
