@@ -302,12 +302,19 @@ class SubsurfaceSolver:
             m, h = self.material, self._history
             reach = (3.0 / float(m.z_r.min()) + float(m.sigma_tr.max())) * motion.max(axis=0)
             now = lk.components(self.geom).astype(np.float32)
-            return compiled.staleness(
-                reach, motion, self.geom.radius, self.geom.centroid, r, e, epoch,
-                np.zeros(0, np.int64) if idx is None else idx, int(links.bounds[2]), int(links.bounds[4]), now,
-                h.data.reshape(7, -1), self._corners(), h.corners.reshape(9, -1), float(m.z_r.min()),
-                float(m.z_v.max()), float(m.sigma_tr.max()), float(limit), np.empty(r.shape[0]),
-            )  # fmt: skip
+            position = np.arange(r.shape[0]) if idx is None else idx
+            score = np.empty(r.shape[0])
+
+            def part(lo, hi):
+                compiled.staleness(
+                    reach, motion, self.geom.radius, self.geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
+                    position[lo:hi], int(links.bounds[2]), int(links.bounds[4]), now, h.data.reshape(7, -1),
+                    self._corners(), h.corners.reshape(9, -1), float(m.z_r.min()), float(m.z_v.max()),
+                    float(m.sigma_tr.max()), float(limit), score[lo:hi],
+                )  # fmt: skip
+
+            compiled.parallel_map(part, r.shape[0], 1 << 18)
+            return score
         score = lk.staleness(self.geom, motion, r, e, epoch, self.material, limit)
         k = np.flatnonzero(score > limit)
         position = k if idx is None else idx[k]

@@ -160,3 +160,24 @@ def test_shadow_map_rasterizer_matches(monkeypatch, perspective):
     assert covered.mean() > 0.5
     assert np.array_equal(np.isfinite(a), covered)
     np.testing.assert_allclose(a[covered], b[covered], rtol=1e-5)
+
+
+def test_warm_up_compiles_every_kernel_a_solve_uses():
+    """After ``warm_up`` (which an interactive Blender runs when the add-on
+    is enabled), in a fresh interpreter, the kernels of every mode have
+    machine code."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    used = ["link_badness", "refine_round", "counting_order", "far_coefficients", "form_factor", "gather",
+            "push_down", "staleness"]  # fmt: skip
+    code = (
+        "from addon.solver import compiled, warm_up\n"
+        f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
+        "warm_up()\n"
+        f"print(any(before), all(getattr(compiled, n).signatures for n in {used!r}))\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "True"], out.stdout + out.stderr
