@@ -133,10 +133,13 @@ def main(argv):
     import addon
     from addon.blender import sync
     from addon.blender.runtime import RUNTIME
+    from addon.solver import compiled, warm_up
 
     addon.register()
+    warm_up()  # compilation (or loading numba's cache) is not timed
     real_solver = sync.SubsurfaceSolver
-    print(f"bench_blender: bpy {bpy.app.version_string}, {args.updates} updates per figure (medians)")
+    kernels = f"compiled (numba {compiled.numba.__version__})" if compiled.ENABLED else "numpy only"
+    print(f"bench_blender: bpy {bpy.app.version_string}, {args.updates} updates per figure (medians), {kernels}")
 
     # 1. Handler overhead, 30K vertices.
     sync.SubsurfaceSolver = StubSolver

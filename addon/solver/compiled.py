@@ -520,7 +520,7 @@ def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, child
     """One round of ``links.refine`` after the oracle's test: the accepted
     links (receivers, emitters, cubature), the leaf pairs that become near
     links, and the next round's candidates, each failing link opening the
-    larger of its nodes that is over budget and can open."""
+    larger of its nodes that is over budget and can open (never a leaf)."""
     k = r.shape[0]
     n_far = n_near = n_next = 0
     for i in range(k):
@@ -547,7 +547,7 @@ def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, child
             continue
         size_e = -1.0 if (is_leaf[ei] or bad_e[i] <= 1.0) else radius[ei]
         size_r = -1.0 if (is_leaf[ri] or bad_r[i] <= 1.0) else radius[ri]
-        if size_e >= size_r:
+        if not is_leaf[ei] and (size_e >= size_r or is_leaf[ri]):
             for j in range(child_ptr[ei], child_ptr[ei + 1]):
                 next_r[c], next_e[c] = ri, children[j]
                 c += 1

@@ -264,10 +264,10 @@ def refine(tree, geom, material, oracle, start=None):
         go = ~ok & ~both
         r, e = r_cand[go], e_cand[go]
         # Open the larger node (as in hierarchical radiosity), of those that
-        # are over budget and can open.
+        # are over budget and can open; a leaf never (its link would vanish).
         size_e = np.where(is_leaf[e] | (bad_e[go] <= 1.0), -1.0, geom.radius[e])
         size_r = np.where(is_leaf[r] | (bad_r[go] <= 1.0), -1.0, geom.radius[r])
-        open_e = size_e >= size_r
+        open_e = ~is_leaf[e] & ((size_e >= size_r) | is_leaf[r])
         r1, e1 = _open(tree, nchild, r[open_e], e[open_e], side="emitter")
         r2, e2 = _open(tree, nchild, r[~open_e], e[~open_e], side="receiver")
         r_cand = np.concatenate([r1, r2])

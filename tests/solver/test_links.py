@@ -105,7 +105,10 @@ def test_far_coefficients_match_the_form_factor_sum_where_far():
 
 def test_magnitude_aware_oracle_beats_the_solid_angle_oracle():
     """At no more links than the paper's oracle (section 5.2) uses, the
-    default oracle's error is several times smaller."""
+    default oracle's largest error is smaller by more than a third. (On this
+    ball, measured: 48.0K links and 4.0e-4 against 48.1K and 7.4e-4; 56.8K
+    and 2.4e-4 against 58.4K and 4.6e-4. A comparison before the paper's
+    oracle stopped dropping links, by opening leaves, read 3x.)"""
     from addon.solver import SubsurfaceSolver, brute_force_radiosity
 
     from .meshes import sun
@@ -114,11 +117,14 @@ def test_magnitude_aware_oracle_beats_the_solid_angle_oracle():
     m = Material.preset("marble")
     E = sun(v, f)
     R = brute_force_radiosity(v, f, E, m)
-    results = {}
-    for name, oracle in (("paper", lk.SolidAngleOracle(0.1, 0.1)), ("ours", lk.Oracle.from_tolerance(0.1))):
+
+    def solve(oracle):
         s = SubsurfaceSolver(v, f, m, mode="on-the-fly")
         s.oracle = oracle
         B = s.face_radiosity(E)
-        results[name] = (s.stats["links"], np.max(np.abs(B - R) / R))
-    (links_p, err_p), (links_o, err_o) = results["paper"], results["ours"]
-    assert links_o <= 1.2 * links_p and err_o < err_p / 3, results
+        return s.stats["links"], np.max(np.abs(B - R) / R)
+
+    for e, tolerance in ((0.3, 0.1), (0.2, 0.02)):
+        links_p, err_p = solve(lk.SolidAngleOracle(e, e))
+        links_o, err_o = solve(lk.Oracle.from_tolerance(tolerance))
+        assert links_o <= links_p and err_o < err_p / 1.5, (e, tolerance, links_p, err_p, links_o, err_o)
