@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..solver import SubsurfaceSolver
+from ..solver import SubsurfaceSolver, warm_up
 from ..solver.irradiance import face_irradiance
 from . import lights as scene_lights
 from . import mesh_io, props
@@ -333,6 +333,7 @@ _RECORDED = ("counts", "corner_verts", "faces", "positions", "matrix", "solver_k
 def _solve(job):
     """Run ``job`` (numpy only, no bpy: it may run in a worker thread);
     returns the solver, B (V, 3) float32 and timings (ms)."""
+    warm_up()
     t1 = time.perf_counter()
     solver_vertices = job.positions.astype(np.float64) @ job.stretch.T
     solver = job.solver

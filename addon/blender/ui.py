@@ -122,7 +122,10 @@ class MATERIAL_PT_waxwork_stats(WaxworkPanel, bpy.types.Panel):
         col.label(text=f"Read and write: {stats['ms_overhead']:.1f} ms")
         col.label(text=f"Solves: {state.solves}")
         # The per-link loops run compiled only where numba is installed in Blender's Python.
-        col.label(text="Kernels: compiled (numba)" if compiled.ENABLED else "Kernels: numpy (no numba)")
+        if compiled.ENABLED:
+            col.label(text="Kernels: compiled (numba)")
+        else:
+            col.label(text="Kernels: numpy" + (f" (numba failed: {compiled.FAILURE})" if compiled.FAILURE else ""))
 
 
 classes = (

@@ -32,6 +32,16 @@ ENABLED = numba is not None
 """Whether the solver uses these kernels (tests switch it off to run the
 numpy code)."""
 
+FAILURE = ""
+"""Why the kernels were switched off after numba was found (``disable``)."""
+
+
+def disable(reason):
+    """Use the numpy code from now on (the kernels failed here: ``reason``)."""
+    global ENABLED, FAILURE
+    ENABLED, FAILURE = False, reason
+
+
 # Items per kernel call when work is shared between threads.
 CHUNK = 1 << 15
 

@@ -9,6 +9,7 @@ deforms, in the evaluation modes of section 5.5:
 4. evaluation: pull up E, gather over links, push down, average at vertices.
 """
 
+import threading
 import time
 
 import numpy as np
@@ -504,24 +505,37 @@ class SubsurfaceSolver:
         return vertex_average(self._leaf_faces, self._leaf_vertices_mm.shape[0], B_fine, a)[: len(self.vertices)]
 
 
+_WARM = threading.Lock()
+_warmed = False
+
+
 def warm_up():
     """Compile the solver's kernels (``compiled``, when numba is there) with
     a small solve in every mode, so that a first real solve does not wait for
-    it (seconds, once per installation: numba caches the machine code)."""
-    if not compiled.ENABLED:
-        return
-    from .io_mesh import sphere
+    it (seconds, once per installation: numba caches the machine code). Once
+    per process; callers in other threads wait for the first. If a kernel
+    fails here (numba cannot compile or run it on this machine), the solver
+    uses its numpy code from then on (``compiled.FAILURE`` says why)."""
+    global _warmed
+    with _WARM:
+        if _warmed or not compiled.ENABLED:
+            return
+        from .io_mesh import sphere
 
-    v, f = sphere(3, 50.0)
-    E = np.ones((f.shape[0], 3))
-    cap = v.copy()
-    cap[v[:, 2] > 40.0, 0] += 1.0
-    for mode in MODES:
-        s = SubsurfaceSolver(v, f, Material.preset("marble"), mode=mode)
-        s.face_radiosity(E)
-        for w in (cap, v * np.array([1.0, 1.0, 1.2])):
-            s.update_geometry(w)
-            s.face_radiosity(E)
+        v, f = sphere(3, 50.0)
+        E = np.ones((f.shape[0], 3))
+        cap = v.copy()
+        cap[v[:, 2] > 40.0, 0] += 1.0
+        try:
+            for mode in MODES:
+                s = SubsurfaceSolver(v, f, Material.preset("marble"), mode=mode)
+                s.face_radiosity(E)
+                for w in (cap, v * np.array([1.0, 1.0, 1.2])):
+                    s.update_geometry(w)
+                    s.face_radiosity(E)
+        except Exception as exc:
+            compiled.disable(f"{type(exc).__name__}: {exc}")
+        _warmed = True
 
 
 def _budget(stale, score, budget):

@@ -181,3 +181,24 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     root = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "True"], out.stdout + out.stderr
+
+
+def test_a_kernel_that_fails_hands_over_to_the_numpy_code(monkeypatch):
+    """If numba cannot compile or run a kernel on some machine, ``warm_up``
+    (the first Blender solve's, or the add-on's at start) switches to the
+    numpy code and keeps the reason, rather than every solve failing."""
+    import addon.solver.subsurface as ss
+
+    monkeypatch.setattr(ss, "_warmed", False)
+    monkeypatch.setattr(compiled, "FAILURE", "")
+
+    def broken(*args):
+        raise RuntimeError("no machine code here")
+
+    monkeypatch.setattr(compiled, "gather", broken)
+    monkeypatch.setattr(compiled, "ENABLED", True)
+    ss.warm_up()
+    assert not compiled.ENABLED and "no machine code here" in compiled.FAILURE
+    v, f = ball(2)
+    B = SubsurfaceSolver(v, f, MARBLE).face_radiosity(sun(v, f))
+    assert np.all(np.isfinite(B)) and B.min() > 0
