@@ -569,19 +569,43 @@ def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, child
 
 
 @_jit
-def counting_order(key, n_keys):
-    """The stable order that sorts ``key`` (k,) of values in [0, n_keys)
-    (a counting sort: ``links.arrange``'s argsort in one pass)."""
-    start = np.zeros(n_keys + 1, np.int64)
-    for x in key:
-        start[x + 1] += 1
-    for j in range(n_keys):
+def _run_key(i, far, cubature, near, n_leaves, n, by_receiver):
+    """Run (``links.RUNS``) of link i of ``far`` then ``near``, times ``n``
+    plus its receiver if ``by_receiver``."""
+    if i < far.shape[0]:
+        recv = far[i, 0]
+        run = 2 * (recv < n_leaves) + cubature[i]
+    else:
+        recv = near[i - far.shape[0], 0]
+        run = 4
+    return run * n + recv if by_receiver else run
+
+
+@_jit
+def arrange(far, cubature, near, n_leaves, n, by_receiver):
+    """``links.arrange``'s order in two passes (a counting sort that writes
+    each link in place): receivers and emitters (k,) of ``far`` (kf, 2) and
+    ``near`` (kn, 2) in runs, by receiver within a run if ``by_receiver``
+    (``n`` receivers), else as they come; and the runs' bounds (6,)."""
+    k = far.shape[0] + near.shape[0]
+    per = n if by_receiver else 1
+    start = np.zeros(5 * per + 1, np.int64)
+    for i in range(k):
+        start[_run_key(i, far, cubature, near, n_leaves, n, by_receiver) + 1] += 1
+    for j in range(5 * per):
         start[j + 1] += start[j]
-    order = np.empty(key.shape[0], np.int64)
-    for i in range(key.shape[0]):
-        order[start[key[i]]] = i
-        start[key[i]] += 1
-    return order
+    bounds = np.empty(6, np.int64)
+    for run in range(6):
+        bounds[run] = start[run * per]
+    recv = np.empty(k, np.int64)
+    emit = np.empty(k, np.int64)
+    for i in range(k):
+        key = _run_key(i, far, cubature, near, n_leaves, n, by_receiver)
+        at = start[key]
+        start[key] += 1
+        pair = far[i] if i < far.shape[0] else near[i - far.shape[0]]
+        recv[at], emit[at] = pair[0], pair[1]
+    return recv, emit, bounds
 
 
 @_jit

@@ -168,14 +168,15 @@ def arrange(n_leaves, far, cubature, near, by_receiver):
     """Links (without coefficients) from ``refine``'s output, in runs, and
     sorted by receiver within each run if ``by_receiver`` (for a gather by
     ``reduceat``, when the links are kept)."""
+    if compiled.ENABLED:
+        n = max(int(far[:, 0].max(initial=0)), int(near[:, 0].max(initial=0))) + 1
+        recv, emit, bounds = compiled.arrange(far, cubature, near, n_leaves, n, by_receiver)
+        return _without_coefficients(recv, emit, bounds, by_receiver)
     leaf = far[:, 0] < n_leaves
     kind = np.concatenate([2 * leaf + cubature, np.full(near.shape[0], 4)]).astype(np.int64)
     recv = np.concatenate([far[:, 0], near[:, 0]])
     emit = np.concatenate([far[:, 1], near[:, 1]])
-    if compiled.ENABLED:
-        n = int(recv.max(initial=0)) + 1 if by_receiver else 1
-        order = compiled.counting_order(kind * n + recv if by_receiver else kind, len(RUNS) * n)
-    elif by_receiver:
+    if by_receiver:
         n = int(recv.max(initial=0)) + 1
         key = kind * n + recv
         # An unstable sort of 32-bit keys is several times faster (SIMD), and
@@ -184,9 +185,14 @@ def arrange(n_leaves, far, cubature, near, by_receiver):
     else:
         order = np.argsort(kind.astype(np.uint8), kind="stable")
     bounds = np.searchsorted(kind[order], np.arange(len(RUNS) + 1))
+    return _without_coefficients(recv[order], emit[order], bounds, by_receiver)
+
+
+def _without_coefficients(recv, emit, bounds, by_receiver):
+    """``Links`` of arranged receivers, emitters and bounds, coefficients zero."""
     k, kc = recv.shape[0], int(bounds[2])
     coef = (np.zeros((7, 3, kc), dtype=COEF_DTYPE), np.zeros((3, k - kc), dtype=COEF_DTYPE))
-    return Links(recv[order], emit[order], bounds, *coef, by_receiver=by_receiver)
+    return Links(recv, emit, bounds, *coef, by_receiver=by_receiver)
 
 
 def concatenate(parts):

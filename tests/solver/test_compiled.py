@@ -54,6 +54,24 @@ def test_refinement_chooses_the_same_links(monkeypatch, scene):
     assert a[3] == b[3]
 
 
+def test_arrangement_matches(monkeypatch, scene):
+    """The same links in each run; by receiver within runs, or in the order
+    given (then exactly the numpy code's)."""
+    _, _, tree, g = scene
+    far, cubature, near, _ = lk.refine(tree, g, MARBLE, lk.Oracle.from_tolerance(0.1))
+    for by_receiver in (True, False):
+        a, b = both(monkeypatch, lk.arrange, tree.n_leaves, far, cubature, near, by_receiver)
+        assert np.array_equal(a.bounds, b.bounds)
+        if not by_receiver:
+            assert np.array_equal(a.recv, b.recv) and np.array_equal(a.emit, b.emit)
+            continue
+        for lo, hi in zip(a.bounds[:-1], a.bounds[1:], strict=True):
+            assert np.all(np.diff(a.recv[lo:hi]) >= 0)
+            pa = np.stack([a.recv[lo:hi], a.emit[lo:hi]], 1)
+            pb = np.stack([b.recv[lo:hi], b.emit[lo:hi]], 1)
+            assert np.array_equal(pa[np.lexsort(pa.T)], pb[np.lexsort(pb.T)])
+
+
 def test_far_coefficients_match(monkeypatch, scene):
     """Every far-link rule: point or 7-point emitter, with gradients or the
     value only."""
@@ -170,7 +188,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     import sys
     from pathlib import Path
 
-    used = ["link_badness", "refine_round", "counting_order", "far_coefficients", "form_factor", "gather",
+    used = ["link_badness", "refine_round", "arrange", "far_coefficients", "form_factor", "gather",
             "push_down", "staleness"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
