@@ -648,12 +648,13 @@ def _invariants(x, y, inv, at):
 
 # fmt: off
 @_jit
-def staleness(reach, motion, radius, centroid, r, e, epoch, idx, one_from, near_from, now, then, corners,
-              hist_corners, z_r, z_v, sigma, limit, out):
+def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, one_from, near_from, now, then,
+              corners, hist_corners, z_r, z_v, sigma, limit, out):
 # fmt: on
-    """``SubsurfaceSolver._staleness``: ``links.staleness`` of each link,
-    and for links with one coefficient (at positions ``idx[i]`` in their
-    ``Links`` from ``one_from`` on; near links from ``near_from``)
+    """``links.link_staleness``: ``links.staleness`` of each link, and for
+    links with one coefficient (at positions ``position[i]`` in their
+    ``Links``, or ``first + i`` if ``position`` is empty, from ``one_from``
+    on; near links from ``near_from``)
     that it finds stale, ``links.relative_staleness`` instead. ``reach``
     (n,): each node's largest motion over the history's rows times the
     kernel's largest log-derivative; ``now`` (7, n), ``then`` (7, rows n):
@@ -676,7 +677,8 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, idx, one_from, near_
                 d = math.sqrt((centroid[a, 0] - centroid[b, 0]) ** 2 + (centroid[a, 1] - centroid[b, 1]) ** 2
                               + (centroid[a, 2] - centroid[b, 2]) ** 2)
                 score = (3.0 / max(d, radius[a] + radius[b] + z_r) + sigma) * m
-            if score > limit and idx[i] >= one_from:
+            at = position[i] if position.shape[0] else first + i
+            if score > limit and at >= one_from:
                 for j in range(7):
                     c_now[j], c_then[j] = now[j, a], then[j, row * n + a]
                     o_now[j], o_then[j] = now[j, b], then[j, row * n + b]
@@ -685,7 +687,7 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, idx, one_from, near_
                 scale = max(inv[0], inv[4] + inv[5] + z_r)
                 m = abs(inv[0] - inv[6]) + abs(inv[4] - inv[10]) + abs(inv[5] - inv[11])
                 m += z_v * ((abs(inv[1] - inv[7]) + abs(inv[2] - inv[8])) / scale + abs(inv[3] - inv[9]))
-                if idx[i] >= near_from:
+                if at >= near_from:
                     m += _shape_change(corners, b, hist_corners, row * L + b, c_now, c_then)
                 score = (3.0 / scale + sigma) * m
         out[i] = score

@@ -702,6 +702,41 @@ def components(geom):
     return np.concatenate([geom.centroid.T, geom.normal.T, geom.radius[None]])
 
 
+def link_staleness(geom, corners, history, motion, r, e, epoch, position, bounds, material, limit):
+    """Staleness (k,) of links (r, e, epoch (k,) each) of a ``Links`` with
+    run ``bounds``, at ``position`` (k,) in it (None: all of it, in order):
+    from each end's motion (``staleness``), and for links with one
+    coefficient that this finds stale, from the ends' motion relative to
+    each other (``relative_staleness``). ``corners`` (9, L) float32: the leaf
+    triangles now (a row of ``History.corners``)."""
+    if compiled.ENABLED:
+        z_r, z_v, sigma = float(material.z_r.min()), float(material.z_v.max()), float(material.sigma_tr.max())
+        reach = (3.0 / z_r + sigma) * motion.max(axis=0)
+        now = components(geom).astype(np.float32)
+        then, hist_corners = history.data.reshape(7, -1), history.corners.reshape(9, -1)
+        given = np.zeros(0, np.int64) if position is None else position
+        score = np.empty(r.shape[0])
+
+        def part(lo, hi):
+            compiled.staleness(
+                reach, motion, geom.radius, geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
+                given[lo:hi] if given.size else given, lo, int(bounds[2]), int(bounds[4]), now, then, corners,
+                hist_corners, z_r, z_v, sigma, float(limit), score[lo:hi],
+            )  # fmt: skip
+
+        compiled.parallel_map(part, r.shape[0], 1 << 18)
+        return score
+    score = staleness(geom, motion, r, e, epoch, material, limit)
+    k = np.flatnonzero(score > limit)
+    at = k if position is None else position[k]
+    one = at >= bounds[2]
+    k, at = k[one], at[one]
+    if k.size:
+        args = (corners, history, r[k], e[k], epoch[k], material, at >= bounds[4])
+        score[k] = relative_staleness(geom, *args)
+    return score
+
+
 def staleness(geom, motion, r, e, epoch, material, limit):
     """Estimated relative change (k,) of link coefficients since their epoch:
     the kernel's log-derivative ``3/d + sigma_tr`` times the motion of both

@@ -293,39 +293,12 @@ class SubsurfaceSolver:
         return parts
 
     def _staleness(self, links, motion, limit, idx=None):
-        """Staleness (k,) of ``links``, or of the links ``idx`` (k,): from
-        each end's motion (``links.staleness``), and for links with one
-        coefficient that this finds stale, from the ends' motion relative to
-        each other (``links.relative_staleness``)."""
+        """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
+        (``links.link_staleness``)."""
         at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
-        if compiled.ENABLED:
-            m, h = self.material, self._history
-            reach = (3.0 / float(m.z_r.min()) + float(m.sigma_tr.max())) * motion.max(axis=0)
-            now = lk.components(self.geom).astype(np.float32)
-            position = np.arange(r.shape[0]) if idx is None else idx
-            score = np.empty(r.shape[0])
-
-            def part(lo, hi):
-                compiled.staleness(
-                    reach, motion, self.geom.radius, self.geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
-                    position[lo:hi], int(links.bounds[2]), int(links.bounds[4]), now, h.data.reshape(7, -1),
-                    self._corners(), h.corners.reshape(9, -1), float(m.z_r.min()), float(m.z_v.max()),
-                    float(m.sigma_tr.max()), float(limit), score[lo:hi],
-                )  # fmt: skip
-
-            compiled.parallel_map(part, r.shape[0], 1 << 18)
-            return score
-        score = lk.staleness(self.geom, motion, r, e, epoch, self.material, limit)
-        k = np.flatnonzero(score > limit)
-        position = k if idx is None else idx[k]
-        one = position >= links.bounds[2]
-        k, position = k[one], position[one]
-        if k.size:
-            near = position >= links.bounds[4]
-            args = (self._corners(), self._history, r[k], e[k], epoch[k], self.material, near)
-            score[k] = lk.relative_staleness(self.geom, *args)
-        return score
+        args = (self.geom, self._corners(), self._history, motion, r, e, epoch, idx, links.bounds)
+        return lk.link_staleness(*args, self.material, limit)
 
     def _corners(self):
         """The leaf triangles' corners (9, L) float32, mm, in tree order (as
