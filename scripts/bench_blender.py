@@ -6,9 +6,16 @@ depsgraph (``view_layer.update()`` after each pose change, as the UI does):
    with a stub in place of the solver, since the glue's work does not depend
    on the solver's;
 2. updates per second posing an armature on a 30K-triangle Suzanne, per
-   evaluation mode, with the real solver (unless ``--stub-solver``).
+   evaluation mode, with the real solver (unless ``--stub-solver``), each
+   update solved in full before the next;
+3. an interactive drag (``drag``): the ears bent continuously for some
+   seconds, solves in the background, incremental mode with a viewport
+   budget: colours written per second, the time from a pose to its colours,
+   and each write's error against a converged solve (on-the-fly, from
+   scratch, of the same inputs); then how long the shading takes to settle
+   after letting go, and its error then.
 
-    python scripts/bench_blender.py [--updates 10] [--modes RENDER INCREMENTAL] [--tolerance 0.1]
+    python scripts/bench_blender.py [--updates 10] [--modes RENDER INCREMENTAL] [--budgets 0 200000]
 
 Prints one line per figure; nothing is asserted.
 """
@@ -115,6 +122,68 @@ def pose_updates(ob, arm, n, runtime):
     return walls, stats
 
 
+def converged(job, s, E):
+    """A from-scratch (on-the-fly) solve of ``job``'s inputs and irradiance
+    ``E``, with solver ``s``'s settings: B (V, 3)."""
+    from addon.solver import SubsurfaceSolver
+
+    vertices = job.positions.astype(np.float64) @ job.stretch.T
+    reference = SubsurfaceSolver(vertices, job.faces, job.material, s.mm_per_unit, s.tolerance, mode="on-the-fly")
+    return reference.vertex_radiosity(E)
+
+
+def error(B, reference):
+    """RMS and max of |B - reference| per vertex and channel, relative to
+    the reference or, where darker, to 1% of its brightest vertex."""
+    rel = np.abs(B - reference) / np.maximum(reference, 0.01 * reference.max(axis=0))
+    return float(np.sqrt(np.mean(rel**2))), float(rel.max())
+
+
+def drag(ob, arm, seconds, runtime, sync, hz=30.0):
+    """Bend the ears for ``seconds`` as an artist drags a bone in an
+    interactive Blender: a new pose and a depsgraph update every ``1 / hz``
+    s, and ``sync.poll`` after each (the timer; solves run in the
+    background). Then the artist lets go, and the timer runs until the
+    shading has settled.
+
+    Returns per write during the drag (seconds since its pose was read,
+    its job's inputs, B, E), and for the settling after it: seconds from
+    the last pose, solves, and the last write's (job, B, E)."""
+    from concurrent.futures import wait
+
+    state = runtime.find(ob.session_uid)
+    posed, writes = {}, []
+
+    def watch(t):
+        job = state.job_inputs
+        if job is not None and id(job) not in posed:
+            posed[id(job)] = (t, job)
+
+    def poll(t):
+        solves, job = state.solves, state.job_inputs
+        sync.poll()
+        if state.solves > solves:
+            writes.append((t - posed[id(job)][0], job, state.B.copy(), state.E))
+        watch(t)
+
+    start = time.perf_counter()
+    while (t := time.perf_counter() - start) < seconds:
+        demo.flap(arm, -0.3 + 0.7 * (0.5 - 0.5 * np.cos(np.pi * t)))
+        bpy.context.view_layer.update()
+        watch(t)
+        poll(time.perf_counter() - start)
+        time.sleep(max(0.0, 1.0 / hz - (time.perf_counter() - start - t)))
+    during, let_go = len(writes), time.perf_counter() - start
+    while state.job is not None or state.deferred:
+        if state.job is not None:
+            wait([state.job])
+        else:
+            time.sleep(sync.POLL_SECONDS)
+        poll(time.perf_counter() - start)
+    settle = (time.perf_counter() - start - let_go, len(writes) - during, writes[-1][1:])
+    return writes[:during], settle
+
+
 def ms(seconds):
     return 1000.0 * statistics.median(seconds)
 
@@ -127,6 +196,8 @@ def main(argv):
     parser.add_argument("--rate-levels", type=int, default=3)
     parser.add_argument("--rate-triangles", type=int, default=30000)
     parser.add_argument("--stub-solver", action="store_true", help="part 2 with the stub solver too")
+    parser.add_argument("--budgets", nargs="*", type=int, default=[0, 200000], help="part 3's viewport budgets")
+    parser.add_argument("--drag-seconds", type=float, default=6.0, help="part 3's drag")
     parser.add_argument("--tolerance", type=float, help="the objects' solver tolerance (default: the solver's)")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -202,6 +273,31 @@ def main(argv):
         )
         if state.message:
             print(f"  message: {state.message}")
+
+    # 3. Interactive: background solves, incremental mode, viewport budgets.
+    sync.SubsurfaceSolver = real_solver
+    for budget in args.budgets:
+        ob, arm, _ = scene(args.rate_levels, args.rate_triangles, "INCREMENTAL", args.tolerance)
+        ob.waxwork.viewport_budget = budget
+        bpy.context.view_layer.update()
+        RUNTIME.background = True
+        try:
+            writes, (settle_s, settle_n, last) = drag(ob, arm, args.drag_seconds, RUNTIME, sync)
+        finally:
+            RUNTIME.background = None
+        state = RUNTIME.find(ob.session_uid)
+        errors = np.array([error(B, converged(job, state.solver, E)) for _, job, B, E in writes])
+        final = error(last[1], converged(last[0], state.solver, last[2]))
+        latency = [w[0] for w in writes]
+        print(
+            f"interactive, budget {budget or 'none'}: {len(writes) / args.drag_seconds:.2f} updates/s over a "
+            f"{args.drag_seconds:g} s drag (pose to colours: median {ms(latency):.0f} ms, slowest "
+            f"{1000 * max(latency):.0f} ms); error of each against a converged solve: RMS "
+            f"{errors[:, 0].min():.1e}-{errors[:, 0].max():.1e}, "
+            f"max {errors[:, 1].min():.1e}-{errors[:, 1].max():.1e}; "
+            f"settled {settle_s:.2f} s after letting go ({settle_n} solves, {sync.SETTLE_SECONDS:g} s of it "
+            f"waiting for still inputs): RMS {final[0]:.1e}, max {final[1]:.1e}"
+        )
     addon.unregister()
 
 

@@ -149,6 +149,18 @@ class WaxworkObjectSettings(bpy.types.PropertyGroup):
         default="INCREMENTAL",
         update=_request_update,
     )
+    viewport_budget: IntProperty(
+        name="Viewport Budget",
+        description=(
+            "Incremental mode, while you edit in the viewport: most links a solve recomputes (0: no limit). "
+            "The shading keeps up sooner and settles over the solves that follow; renders, playback and "
+            "scripts always solve in full"
+        ),
+        default=200_000,
+        min=0,
+        soft_max=5_000_000,
+        step=10_000,
+    )
     hierarchy: EnumProperty(
         name="Hierarchy",
         description="Hierarchy of elements the solver links",

@@ -42,8 +42,14 @@ class ObjectState:
     irradiance_key : tuple
         Everything E depends on besides positions: lights, world, eta,
         shadow settings.
+    E : (F, 3) float64 or None
+        Irradiance per face of the last successful solve (a solve that only
+        settles reuses it).
     B : (V, 3) float32 or None
         Radiosity at the vertices from the last successful solve.
+    deferred : int
+        Stale links the last solve left for later, within its budget
+        (``viewport_budget``): solves follow until none are left.
     rgba : (4 V,) float32 or None
         The buffer ``B`` is written from (RGBA, reused between writes).
     needs_write : bool
@@ -72,7 +78,9 @@ class ObjectState:
     solver_key: tuple = ()
     material: object = None
     irradiance_key: tuple = ()
+    E: np.ndarray | None = None
     B: np.ndarray | None = None
+    deferred: int = 0
     rgba: np.ndarray | None = None
     needs_write: bool = False
     solves: int = 0
@@ -104,11 +112,16 @@ class Runtime:
         Whether viewport solves run in a worker thread; None (the default):
         as ``interactive``, which ``register`` sets to ``not
         bpy.app.background``. Tests set it.
+    last_input : float
+        ``time.monotonic()`` of the last viewport update that changed a
+        background solve's inputs: solves that only settle wait until the
+        inputs stay still.
     """
 
     def __init__(self):
         self.background = None
         self.interactive = False
+        self.last_input = 0.0
         self._one_at_a_time = threading.Lock()
         self.reset()
 

@@ -42,9 +42,12 @@ from .runtime import RUNTIME
 # not wait for them. Frame changes solve at once, so that each frame shows
 # its own colours (playback, viewport renders of an animation, scripts that
 # step frames); so do "Update now" and renders.
-BACKGROUND_EVENTS = ("depsgraph_update", "catch_up")
+BACKGROUND_EVENTS = ("depsgraph_update", "catch_up", "settle")
 # Seconds between looks at background solves.
 POLL_SECONDS = 0.05
+# Seconds the inputs stay still before solves that only settle (links a
+# viewport budget deferred) start: while the artist poses, new poses go first.
+SETTLE_SECONDS = 0.3
 EDIT_MODE_MESSAGE = "In Edit Mode: colours are kept and update when you leave Edit Mode"
 # Updates of these datablock types may change a solve's inputs; updates of
 # other objects (cameras, unrelated meshes) cannot.
@@ -156,7 +159,7 @@ def sync(scene, depsgraph, event, force=()):
         asynchronous = RUNTIME.solves_in_background() and depsgraph.mode == "VIEWPORT" and event in BACKGROUND_EVENTS
         for ob_eval in translucent_objects(depsgraph):
             uid = ob_eval.original.session_uid
-            update_object(scene, ob_eval, shared, uid in force, asynchronous and uid not in force)
+            update_object(scene, ob_eval, shared, uid in force, asynchronous and uid not in force, event)
         RUNTIME.prune({ob.session_uid for ob in bpy.data.objects if ob.type == "MESH" and ob.waxwork.enabled})
         RUNTIME.message = ""
     except Exception as exc:  # never into Blender's event loop
@@ -167,15 +170,18 @@ def sync(scene, depsgraph, event, force=()):
         RUNTIME.busy = False
 
 
-def update_object(scene, ob_eval, shared, force=False, asynchronous=False):
+def update_object(scene, ob_eval, shared, force=False, asynchronous=False, event=""):
     """Update one evaluated object, in a background thread if
     ``asynchronous`` (``poll`` finishes it); problems go to its state's
-    message."""
+    message. Links a budget deferred are settled on the "settle" event
+    (``poll``) or by a solve for new inputs, not on other events (such as
+    the update that writing the colours causes)."""
     ob = ob_eval.original
     state = RUNTIME.state(ob.session_uid, shared.depsgraph.mode)
     state.name = ob.name
     if ob.mode == "EDIT":
         state.message = EDIT_MODE_MESSAGE
+        state.deferred = 0  # leaving Edit Mode solves again
         RUNTIME.counters["skip:edit_mode"] += 1
         return
     if force:
@@ -186,7 +192,7 @@ def update_object(scene, ob_eval, shared, force=False, asynchronous=False):
         state.solver = None
 
     def step():
-        if _update(scene, ob, ob_eval, state, shared, asynchronous):
+        if _update(scene, ob, ob_eval, state, shared, asynchronous, event != "settle"):
             state.message = ""
 
     _guarded(ob, state, step)
@@ -206,9 +212,10 @@ def _guarded(ob, state, step):
         traceback.print_exc()
 
 
-def _update(scene, ob, ob_eval, state, shared, asynchronous=False):
+def _update(scene, ob, ob_eval, state, shared, asynchronous=False, inputs_only=True):
     """The steps of one update; returns whether it solved or wrote (or,
-    ``asynchronous``, started a background solve)."""
+    ``asynchronous``, started a background solve). ``inputs_only``: solve
+    only if an input changed, not to settle deferred links."""
     t0 = time.perf_counter()
     mesh = ob_eval.data
     if not isinstance(mesh, bpy.types.Mesh):
@@ -241,13 +248,17 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False):
     regeometry = moved or stretched
     rematerial = material != state.material
     reirradiate = moved or transformed or irradiance_key != state.irradiance_key
-    if not (rebuild or regeometry or rematerial or reirradiate):
+    changed = rebuild or regeometry or rematerial or reirradiate
+    settle = state.deferred > 0 and not rebuild and not inputs_only
+    if not (changed or settle):
         if state.needs_write and state.B is not None:
             _write(ob, state)
             state.needs_write = False
             return True
         RUNTIME.counters["skip:unchanged"] += 1
         return False
+    if changed and asynchronous:
+        RUNTIME.last_input = time.monotonic()
     if state.job is not None:
         # A background solve of this object runs: look again when it ends.
         state.pending = True
@@ -288,6 +299,8 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False):
         solver_key=solver_key,
         material=material,
         irradiance_key=irradiance_key,
+        irradiance=None if reirradiate else state.E,
+        budget=(settings.viewport_budget or None) if asynchronous and settings.mode == "INCREMENTAL" else None,
         ms_read=1000.0 * (time.perf_counter() - t0),
     )
     if asynchronous:
@@ -305,7 +318,9 @@ class _Job:
     """Everything one solve needs, read from Blender beforehand (plain
     arrays and numbers: a background thread runs it): what to redo, and the
     inputs, which ``_finish`` records as the ones last solved
-    (``_RECORDED``)."""
+    (``_RECORDED``). ``irradiance``: E of the last solve, when its inputs
+    did not change; ``budget``: the solver's ``update_budget`` (interactive
+    viewport solves only)."""
 
     solver: object
     build: dict | None
@@ -323,6 +338,8 @@ class _Job:
     solver_key: tuple
     material: object
     irradiance_key: tuple
+    irradiance: np.ndarray | None
+    budget: int | None
     ms_read: float
 
 
@@ -332,7 +349,7 @@ _RECORDED = ("counts", "corner_verts", "faces", "positions", "matrix", "solver_k
 
 def _solve(job):
     """Run ``job`` (numpy only, no bpy: it may run in a worker thread);
-    returns the solver, B (V, 3) float32 and timings (ms)."""
+    returns the solver, E (F, 3), B (V, 3) float32 and timings (ms)."""
     warm_up()
     t1 = time.perf_counter()
     solver_vertices = job.positions.astype(np.float64) @ job.stretch.T
@@ -344,29 +361,33 @@ def _solve(job):
             solver.update_geometry(solver_vertices)
         if job.rematerial:
             solver.set_material(job.material)
+    solver.update_budget = job.budget
     t2 = time.perf_counter()
-    m = job.matrix
-    world_vertices = job.positions.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    world_faces = job.faces if np.linalg.det(m[:3, :3]) > 0 else job.faces[:, ::-1]
-    eta, shadows = job.material.eta, job.shadow_resolution
-    E = face_irradiance(world_vertices, world_faces, job.lights, job.environment, eta, shadows)
+    E = job.irradiance
+    if E is None:
+        m = job.matrix
+        world_vertices = job.positions.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+        world_faces = job.faces if np.linalg.det(m[:3, :3]) > 0 else job.faces[:, ::-1]
+        eta, shadows = job.material.eta, job.shadow_resolution
+        E = face_irradiance(world_vertices, world_faces, job.lights, job.environment, eta, shadows)
     t3 = time.perf_counter()
     B = solver.vertex_radiosity(E)
     t4 = time.perf_counter()
     if not np.all(np.isfinite(B)):
         raise SolveError("the solver returned values that are not finite")
     times = dict(ms_solve=1000.0 * ((t2 - t1) + (t4 - t3)), ms_irradiance=1000.0 * (t3 - t2))
-    return solver, B.astype(np.float32), times
+    return solver, E, B.astype(np.float32), times
 
 
 def _finish(ob, state, job, result):
     """Record a finished ``job``'s inputs and ``result`` in ``state`` and
     write the colours."""
     t = time.perf_counter()
-    solver, B, times = result
+    solver, E, B, times = result
     for name in _RECORDED:
         setattr(state, name, getattr(job, name))
-    state.solver, state.B = solver, B
+    state.solver, state.E, state.B = solver, E, B
+    state.deferred = int(solver.stats.get("deferred", 0))
     state.solves += 1
     RUNTIME.counters["solves"] += 1
     state.message = ""
@@ -387,7 +408,9 @@ def _finish(ob, state, job, result):
 def poll():
     """Timer: finish the background solves that are done (write their
     colours, in the main thread), and look again at objects that changed
-    meanwhile; runs again while any solve is in flight."""
+    meanwhile, or, once the inputs have stayed still for
+    ``SETTLE_SECONDS``, that have deferred links to settle; runs again while
+    any solve is in flight or any object has links to settle."""
     if RUNTIME.busy:
         return POLL_SECONDS
     again = False
@@ -402,21 +425,26 @@ def poll():
         if ob is None or ob.type != "MESH" or not ob.waxwork.enabled:
             continue
         RUNTIME.busy = True
+        # A failed solve leaves nothing to settle: the next update tries again.
+        state.deferred = 0
         try:
             _guarded(ob, state, lambda: _finish(ob, state, job, future.result()))  # noqa: B023 (called at once)
         finally:
             RUNTIME.busy = False
-    if again:
+    idle = all(state.job is None for state in RUNTIME.objects.values())
+    settle = idle and any(state.deferred for state in RUNTIME.objects.values())
+    if again or (settle and time.monotonic() - RUNTIME.last_input >= SETTLE_SECONDS):
         # A timer's context has no editor; the scene's first view layer is the
         # one a window without one shows.
         scene = bpy.context.scene
         view_layer = bpy.context.view_layer or scene.view_layers[0]
-        sync(scene, view_layer.depsgraph, "catch_up")
+        sync(scene, view_layer.depsgraph, "catch_up" if again else "settle")
     for window in getattr(bpy.context.window_manager, "windows", ()):
         for area in window.screen.areas:
             if area.type == "PROPERTIES":
                 area.tag_redraw()
-    return POLL_SECONDS if any(state.job is not None for state in RUNTIME.objects.values()) else None
+    busy = any(state.job is not None or state.deferred for state in RUNTIME.objects.values())
+    return POLL_SECONDS if busy else None
 
 
 def _write(ob, state):

@@ -82,6 +82,8 @@ class MATERIAL_PT_waxwork_solver(WaxworkPanel, bpy.types.Panel):
         layout.active = settings.enabled
         layout.prop(settings, "tolerance")
         layout.prop(settings, "mode")
+        if settings.mode == "INCREMENTAL":
+            layout.prop(settings, "viewport_budget")
         layout.prop(settings, "hierarchy")
 
 
@@ -121,6 +123,8 @@ class MATERIAL_PT_waxwork_stats(WaxworkPanel, bpy.types.Panel):
         col.label(text=f"Lights and shadows: {stats['ms_irradiance']:.1f} ms")
         col.label(text=f"Read and write: {stats['ms_overhead']:.1f} ms")
         col.label(text=f"Solves: {state.solves}")
+        if state.deferred:
+            col.label(text=f"Settling: {state.deferred:,} links left")
         # The per-link loops run compiled only where numba is installed in Blender's Python.
         if compiled.ENABLED:
             col.label(text="Kernels: compiled (numba)")

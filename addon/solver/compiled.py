@@ -609,6 +609,55 @@ def arrange(far, cubature, near, n_leaves, n, by_receiver):
 
 
 @_jit
+def merge_count(recv, bounds, dead, n, start):
+    """``links.concatenate``, first pass: count one part's live links per
+    run and receiver (``n`` of them) into ``start[1 + run * n + receiver]``."""
+    for run in range(5):
+        for i in range(bounds[run], bounds[run + 1]):
+            if not dead[i]:
+                start[run * n + recv[i] + 1] += 1
+
+
+@_jit
+def merge_write(recv, emit, epoch, bounds, dead, cluster_coef, leaf_coef, n, start, out, out_cluster, out_leaf):
+    """``links.concatenate``, second pass: write one part's live links where
+    ``start`` (the running offsets of each run and receiver) says, into
+    ``out`` (3, k) (receiver, emitter, epoch) and the coefficients."""
+    kc = bounds[2]
+    for run in range(5):
+        for i in range(bounds[run], bounds[run + 1]):
+            if dead[i]:
+                continue
+            key = run * n + recv[i]
+            at = start[key]
+            start[key] += 1
+            out[0, at], out[1, at], out[2, at] = recv[i], emit[i], epoch[i]
+            if run < 2:
+                for a in range(7):
+                    for c in range(3):
+                        out_cluster[a, c, at] = cluster_coef[a, c, i]
+            else:
+                k = at - out_cluster.shape[2]
+                for c in range(3):
+                    out_leaf[c, k] = leaf_coef[c, i - kc]
+
+
+@_jit
+def epoch_count(epoch, dead, count):
+    """``links.History.compact``: add the live links of each epoch to ``count``."""
+    for i in range(epoch.shape[0]):
+        if not dead[i]:
+            count[epoch[i]] += 1
+
+
+@_jit
+def renumber_epochs(epoch, dead, renumber):
+    """``links.History.compact``: epochs through ``renumber`` in place, dead links' 0."""
+    for i in range(epoch.shape[0]):
+        epoch[i] = 0 if dead[i] else renumber[epoch[i]]
+
+
+@_jit
 def _shape_change(corners, at_now, hist, at_then, c_now, c_then):
     """``links._corner_change`` for one near link: the largest change of its
     emitter corners' distances and heights from the receiver, and of its
@@ -692,6 +741,88 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, one
                 score = (3.0 / scale + sigma) * m
         out[i] = score
     return out
+
+
+@_jit
+def leaf_sums(tri, first, last, sums, own):
+    """Per leaf t in [first, last) of tri (L, 3, 3) (tree order), the sums
+    ``sum_up`` adds over nodes, as ``sums[t]`` (16,): area a, a times the
+    centroid c (3), the area vector (3), a (M / 12 + c c^T) with M the
+    corners' scatter (6: xx, yy, zz, xy, xz, yz) and c (3); and ``own[t]``,
+    the farthest corner from c."""
+    for t in range(first, last):
+        u0, u1, u2 = tri[t, 1, 0] - tri[t, 0, 0], tri[t, 1, 1] - tri[t, 0, 1], tri[t, 1, 2] - tri[t, 0, 2]
+        v0, v1, v2 = tri[t, 2, 0] - tri[t, 0, 0], tri[t, 2, 1] - tri[t, 0, 1], tri[t, 2, 2] - tri[t, 0, 2]
+        x0, x1, x2 = 0.5 * (u1 * v2 - u2 * v1), 0.5 * (u2 * v0 - u0 * v2), 0.5 * (u0 * v1 - u1 * v0)
+        a = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        c0 = (tri[t, 0, 0] + tri[t, 1, 0] + tri[t, 2, 0]) / 3.0
+        c1 = (tri[t, 0, 1] + tri[t, 1, 1] + tri[t, 2, 1]) / 3.0
+        c2 = (tri[t, 0, 2] + tri[t, 1, 2] + tri[t, 2, 2]) / 3.0
+        m0 = m1 = m2 = m3 = m4 = m5 = far = 0.0
+        for j in range(3):
+            d0, d1, d2 = tri[t, j, 0] - c0, tri[t, j, 1] - c1, tri[t, j, 2] - c2
+            m0 += d0 * d0
+            m1 += d1 * d1
+            m2 += d2 * d2
+            m3 += d0 * d1
+            m4 += d0 * d2
+            m5 += d1 * d2
+            far = max(far, d0 * d0 + d1 * d1 + d2 * d2)
+        own[t] = math.sqrt(far)
+        row = sums[t]
+        row[0], row[1], row[2], row[3] = a, a * c0, a * c1, a * c2
+        row[4], row[5], row[6] = x0, x1, x2
+        row[7], row[8], row[9] = a * (m0 / 12.0 + c0 * c0), a * (m1 / 12.0 + c1 * c1), a * (m2 / 12.0 + c2 * c2)
+        row[10], row[11], row[12] = a * (m3 / 12.0 + c0 * c1), a * (m4 / 12.0 + c0 * c2), a * (m5 / 12.0 + c1 * c2)
+        row[13], row[14], row[15] = c0, c1, c2
+
+
+@_jit
+def sum_up(sums, child_ptr, children, n_leaves):
+    """Each internal node's ``sums`` row as the sum of its children's
+    (children come before their parent in node order)."""
+    for n in range(n_leaves, sums.shape[0]):
+        sums[n] = 0.0
+        for k in range(child_ptr[n], child_ptr[n + 1]):
+            sums[n] += sums[children[k]]
+
+
+@_jit
+def node_geometry(sums, own, leaf_lo, leaf_hi, first, last, area, centroid, normal, flatness, radius, second):
+    """``hierarchy.node_geometry`` for nodes [first, last) from their
+    ``sums`` (``sum_up``) and the leaves' own radii ``own`` (L,): the radius
+    is the farthest leaf corner from the centroid (exact for a leaf; for a
+    cluster over its leaves: centroid distance plus own radius)."""
+    L = own.shape[0]
+    for n in range(first, last):
+        row = sums[n]
+        A = row[0]
+        lo, hi = leaf_lo[n], leaf_hi[n]
+        area[n] = A
+        for j in range(3):
+            centroid[n, j] = row[1 + j] / A if A > 0 else row[13 + j] / (hi - lo)
+        nlen = math.sqrt(row[4] ** 2 + row[5] ** 2 + row[6] ** 2)
+        for j in range(3):
+            normal[n, j] = row[4 + j] / nlen if nlen > 0 else 0.0
+        flatness[n] = nlen / A if A > 0 else 0.0
+        g0, g1, g2 = centroid[n, 0], centroid[n, 1], centroid[n, 2]
+        if A > 0:
+            second[n, 0] = row[7] / A - g0 * g0
+            second[n, 1] = row[8] / A - g1 * g1
+            second[n, 2] = row[9] / A - g2 * g2
+            second[n, 3] = row[10] / A - g0 * g1
+            second[n, 4] = row[11] / A - g0 * g2
+            second[n, 5] = row[12] / A - g1 * g2
+        else:
+            second[n, :] = 0.0
+        if n < L:
+            radius[n] = own[n]
+        else:
+            far = 0.0
+            for t in range(lo, hi):
+                c = sums[t]
+                far = max(far, math.sqrt((c[13] - g0) ** 2 + (c[14] - g1) ** 2 + (c[15] - g2) ** 2) + own[t])
+            radius[n] = far
 
 
 @_jit

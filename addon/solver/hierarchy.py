@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import compiled
+
 
 @dataclass(frozen=True)
 class Tree:
@@ -179,6 +181,8 @@ def node_geometry(tree, triangles):
     NodeGeometry
     """
     tri = triangles[tree.order]
+    if compiled.ENABLED:
+        return _compiled_geometry(tree, np.ascontiguousarray(tri, dtype=np.float64))
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     a = 0.5 * np.linalg.norm(cross, axis=1)
     c = tri.mean(axis=1)
@@ -243,3 +247,17 @@ def node_geometry(tree, triangles):
     radius[node[starts]] = np.maximum.reduceat(reach, starts)
     radius[:L] = np.sqrt(np.max(np.sum((tri - centroid[:L, None, :]) ** 2, axis=2), axis=1))
     return NodeGeometry(area, centroid, normal, flatness, radius, second)
+
+
+def _compiled_geometry(tree, tri):
+    """``node_geometry`` by the compiled kernels: leaf sums, summed up the
+    tree, then each node's geometry (nodes shared between threads)."""
+    n, L = tree.n_nodes, tree.n_leaves
+    sums, own = np.empty((n, 16)), np.empty(L)
+    compiled.parallel_map(lambda lo, hi: compiled.leaf_sums(tri, lo, hi, sums, own), L)
+    compiled.sum_up(sums, tree.child_ptr, tree.children, L)
+    geom = NodeGeometry(np.empty(n), np.empty((n, 3)), np.empty((n, 3)), np.empty(n), np.empty(n), np.empty((n, 6)))
+    out = (geom.area, geom.centroid, geom.normal, geom.flatness, geom.radius, geom.second_moment)
+    args = (sums, own, tree.leaf_lo, tree.leaf_hi)
+    compiled.parallel_map(lambda lo, hi: compiled.node_geometry(*args, lo, hi, *out), n, 1 << 13)
+    return geom

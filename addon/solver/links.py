@@ -196,30 +196,50 @@ def _without_coefficients(recv, emit, bounds, by_receiver):
 
 
 def concatenate(parts):
-    """One unsorted link set of the live links of ``parts`` (a list of
-    ``Links``), coefficients included."""
-    kinds = [p.kind for p in parts]
-    recv, emit, epoch, cluster, leaf, sizes = [], [], [], [], [], np.zeros(len(RUNS), dtype=np.int64)
-    for run in range(len(RUNS)):
-        for p, kind in zip(parts, kinds, strict=True):
-            idx = np.flatnonzero(~p.dead & (kind == run))
-            recv.append(p.recv[idx])
-            emit.append(p.emit[idx])
-            epoch.append(p.epoch[idx])
-            sizes[run] += idx.size
-            if run < 2:
-                cluster.append(np.take(p.cluster_coef, idx, axis=-1))
-            else:
-                leaf.append(np.take(p.leaf_coef, idx - int(p.bounds[2]), axis=-1))
-    bounds = np.concatenate([[0], np.cumsum(sizes)])
+    """One link set of the live links of ``parts`` (a list of ``Links``),
+    coefficients and epochs included, sorted by receiver within runs (so
+    that it is gathered by runs, as a full link set is)."""
+    n = max(int(p.recv.max(initial=0)) for p in parts) + 1
+    if compiled.ENABLED:
+        start = np.zeros(len(RUNS) * n + 1, dtype=np.int64)
+        for p in parts:
+            compiled.merge_count(p.recv, p.bounds, p.dead, n, start)
+        np.cumsum(start, out=start)
+        bounds = start[::n].copy()
+        k, kc = int(bounds[-1]), int(bounds[2])
+        out = np.empty((3, k), dtype=np.int64)
+        cluster = np.empty((7, 3, kc), dtype=COEF_DTYPE)
+        leaf = np.empty((3, k - kc), dtype=COEF_DTYPE)
+        for p in parts:
+            args = (p.recv, p.emit, p.epoch, p.bounds, p.dead, p.cluster_coef, p.leaf_coef)
+            compiled.merge_write(*args, n, start, out, cluster, leaf)
+        recv, emit, epoch = out[0], out[1], out[2].astype(np.uint8)
+        return Links(recv, emit, bounds, cluster, leaf, by_receiver=True, epoch=epoch)
+    run = np.concatenate([p.kind for p in parts])
+    recv = np.concatenate([p.recv for p in parts])
+    live = np.flatnonzero(~np.concatenate([p.dead for p in parts]))
+    order = live[np.argsort(run[live] * n + recv[live], kind="stable")]
+    bounds = np.searchsorted(run[order], np.arange(len(RUNS) + 1))
+    # Each link's column in the coefficients of all parts side by side.
+    kc = [int(p.bounds[2]) for p in parts]
+    at_c, at_l = np.cumsum([0, *kc]), np.cumsum([0] + [p.recv.shape[0] - c for p, c in zip(parts, kc, strict=True)])
+    column = np.concatenate(
+        [
+            np.r_[np.arange(c) + at_c[i], np.arange(p.recv.shape[0] - c) + at_l[i]]
+            for i, (p, c) in enumerate(zip(parts, kc, strict=True))
+        ]
+    )
+    k_c = int(bounds[2])
+    cluster = np.concatenate([p.cluster_coef for p in parts], axis=-1)
+    leaf = np.concatenate([p.leaf_coef for p in parts], axis=-1)
     return Links(
-        np.concatenate(recv),
-        np.concatenate(emit),
+        recv[order],
+        np.concatenate([p.emit for p in parts])[order],
         bounds,
-        np.concatenate(cluster, axis=-1),
-        np.concatenate(leaf, axis=-1),
-        by_receiver=False,
-        epoch=np.concatenate(epoch),
+        np.ascontiguousarray(cluster[:, :, column[order[:k_c]]]),
+        np.ascontiguousarray(leaf[:, column[order[k_c:]]]),
+        by_receiver=True,
+        epoch=np.concatenate([p.epoch for p in parts])[order],
     )
 
 
@@ -643,7 +663,9 @@ class History:
     coefficients, so each link is judged against the geometry it was
     computed at. Rows no live link uses are dropped (``compact``); when
     ``full`` (one row short of ``capacity``, kept for the update at hand),
-    the update recomputes the oldest links, so that their row goes.
+    the oldest links move to the update at hand where both their ends are
+    bitwise as they were (``unchanged``), the update recomputes the others,
+    and their row goes.
 
     ``data`` (7, capacity, n) float32: centroid x, y, z, normal x, y, z and
     radius, one component per plane; ``corners`` (9, capacity, L) float32:
@@ -670,18 +692,37 @@ class History:
         self.rows += 1
         return h
 
+    def unchanged(self, row, corners, tree):
+        """Nodes (n,) bool all of whose leaf triangles are as in ``row``
+        (bitwise, in the float32 kept): their geometry, and so a coefficient
+        between two of them, is what it was then. ``corners`` (9, L): now."""
+        moved = np.any(self.corners[:, row] != corners, axis=0)
+        count = np.concatenate([[0], np.cumsum(moved)])
+        return count[tree.leaf_hi] == count[tree.leaf_lo]
+
     def compact(self, parts):
-        """Drop the rows no live link of ``parts`` uses, renumbering epochs."""
-        used = np.zeros(self.rows, dtype=bool)
+        """Drop the rows no live link of ``parts`` uses, renumbering epochs;
+        the newest (the geometry now, which a solve with deferred links
+        goes on from) stays."""
+        count = np.zeros(256, dtype=np.int64)
         for p in parts:
-            used |= np.bincount(p.epoch[~p.dead], minlength=self.rows)[: self.rows] > 0
+            if compiled.ENABLED:
+                compiled.epoch_count(p.epoch, p.dead, count)
+            else:
+                count += np.bincount(p.epoch[~p.dead], minlength=256)
+        used = count[: self.rows] > 0
+        used[-1] = True
         if used.all():
             return
         keep = np.flatnonzero(used)
-        renumber = (np.cumsum(used) - 1).astype(np.uint8)
+        renumber = np.zeros(256, dtype=np.uint8)
+        renumber[: self.rows] = np.cumsum(used) - 1
         for p in parts:
             # Dead links' rows may be gone: they take row 0 (and count for nothing).
-            p.epoch = np.where(p.dead, 0, renumber[p.epoch]).astype(np.uint8)
+            if compiled.ENABLED:
+                compiled.renumber_epochs(p.epoch, p.dead, renumber)
+            else:
+                p.epoch = np.where(p.dead, 0, renumber[p.epoch]).astype(np.uint8)
         self.data[:, : keep.size] = self.data[:, keep]
         self.corners[:, : keep.size] = self.corners[:, keep]
         self.rows = keep.size

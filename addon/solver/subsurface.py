@@ -26,7 +26,7 @@ from .reference import _check_irradiance
 
 DEFAULT_TOLERANCE = 0.1
 MODES = ("render", "incremental", "on-the-fly")
-# Parts a local re-link may accumulate before they are merged into one.
+# Parts a local re-link may accumulate before they are merged (``_merge``).
 _MAX_PARTS = 8
 # Rows of node geometry the incremental mode keeps (``links.History``).
 _HISTORY_ROWS = 16
@@ -80,9 +80,13 @@ class SubsurfaceSolver:
     face_groups : bool
         Whether the cluster tree was built within ``face_groups``.
     update_budget : int or None
-        Incremental mode: most stale coefficients recomputed per update
-        (links new to the set, and the oldest links once the history of
-        geometries is full, come on top).
+        Incremental mode: most stale coefficients recomputed per solve (links
+        new to the set, and the oldest links once the history of geometries
+        is full, come on top), stalest first. The stale links left
+        (``stats["deferred"]``) keep their coefficients, and the next solves
+        go on with them, geometry changed or not, until none are left: an
+        update's cost is bounded, and repeated solves settle on the
+        unbudgeted answer (the paper's bound on form factors per frame).
     near_field : {"form factor", "point"}
         How near links are integrated: the semi-analytic form factor, or (for
         comparison, as in the paper's Table 5) one point sample at the
@@ -149,6 +153,7 @@ class SubsurfaceSolver:
         self._links = None
         self._history = None  # node geometry the kept coefficients were computed at
         self._moved = False
+        self._deferred = 0  # stale links an update budget left for later solves
         self._link_stats = {}
         self._geometry_seconds = 0.0
         self._geometry()
@@ -247,6 +252,7 @@ class SubsurfaceSolver:
         """Refine and compute every coefficient, from scratch; the history of
         geometries starts again with the current one (none on the fly)."""
         self._history = None if self.mode == "on-the-fly" else lk.History(self.geom, self._corners(), _HISTORY_ROWS)
+        self._deferred = 0
         links, tested, t_refine = self._refine()
         seconds = self._coefficients(links)
         self._link_stats = self._stats([links], tested, t_refine, seconds, links.count, links.count)
@@ -263,7 +269,7 @@ class SubsurfaceSolver:
         no faster); otherwise only the stale links are re-tested
         (``_relink_stale``)."""
         if len(parts) > _MAX_PARTS:
-            parts = [lk.concatenate(parts)]
+            parts = _merge(parts)
         history = self._history
         motion = history.motion(self.geom, self.material)
         limit = 0.1 * self.oracle.relative
@@ -284,10 +290,21 @@ class SubsurfaceSolver:
             return self._link()
         if self.update_budget is not None:
             stale = _budget(stale, score, int(self.update_budget))
-        if history.full:
-            # The oldest links are recomputed whatever the budget, and their row goes.
-            stale = [m | (~p.dead & (p.epoch == 0)) for m, p in zip(stale, parts, strict=True)]
-        now = history.push(self.geom, self._corners())
+            self._deferred = n_stale - sum(int(np.count_nonzero(m)) for m in stale)
+        # A solve that goes on with deferred links has its geometry's row already.
+        full = self._moved and history.full
+        if full:
+            same = history.unchanged(0, self._corners(), self.tree)
+        now = history.push(self.geom, self._corners()) if self._moved else history.rows - 1
+        if full:
+            # The oldest links whose ends have not changed at all move to
+            # this update's row; the others are recomputed whatever the
+            # budget; and the oldest row goes.
+            for p, m in zip(parts, stale, strict=True):
+                oldest = ~p.dead & (p.epoch == 0)
+                keep = oldest & same[p.recv] & same[p.emit]
+                p.epoch[keep] = now
+                m |= oldest & ~keep
         parts = self._relink_stale(parts, stale, now)
         history.compact(parts)
         return parts
@@ -321,13 +338,13 @@ class SubsurfaceSolver:
         single = lk.oracle_geometry(self.geom, self.oracle)
         restart, switch, switch_cubature, tested = [], [], [], 0
         for p, redo in zip(parts, stale, strict=True):
-            kind = p.kind
-            idx = np.flatnonzero(redo & (kind < 4))  # near links stay near
+            idx = np.flatnonzero(redo[: p.bounds[4]])  # near links stay near
             r, e = p.recv[idx], p.emit[idx]
             tested += idx.size
             bad_e, bad_r, cubature = lk.link_badness(single, is_leaf, r, e, self.material, self.oracle)
             ok = (bad_e <= 1.0) & (bad_r <= 1.0)
-            same = ok & (cubature == (kind[idx] % 2 == 1))
+            run = np.searchsorted(p.bounds, idx, side="right") - 1
+            same = ok & (cubature == (run % 2 == 1))
             restart.append(np.stack([r[~ok], e[~ok]], axis=1))
             switch.append(np.stack([r[ok & ~same], e[ok & ~same]], axis=1))
             switch_cubature.append(cubature[ok & ~same])
@@ -390,7 +407,7 @@ class SubsurfaceSolver:
         parts = self._links
         if self.mode == "on-the-fly" or parts is None or (self._moved and self.mode == "render"):
             parts = self._link()
-        elif self._moved:
+        elif self._moved or self._deferred:
             parts = self._relink(parts)
         self._moved = False
         self._links = None if self.mode == "on-the-fly" else parts
@@ -404,6 +421,7 @@ class SubsurfaceSolver:
             seconds_gather=t2 - t1,
             seconds=t2 - t0,
             links_per_face=self._link_stats["links"] / len(self.faces),
+            deferred=self._deferred,
         )
         self._link_stats = dict(
             self._link_stats,
@@ -511,13 +529,30 @@ def warm_up():
         _warmed = True
 
 
+def _merge(parts):
+    """Fewer parts: all but the largest merged into one, which leaves the
+    bulk of the links where they are; or all of them, once a quarter of the
+    links are dead (``links.concatenate``)."""
+    size = [p.recv.shape[0] for p in parts]
+    if sum(int(np.count_nonzero(p.dead)) for p in parts) > 0.25 * sum(size):
+        return [lk.concatenate(parts)]
+    big = int(np.argmax(size))
+    return [parts[big], lk.concatenate(parts[:big] + parts[big + 1 :])]
+
+
 def _budget(stale, score, budget):
     """The ``budget`` stalest (by ``score``) of the stale links (masks per part)."""
-    flat = np.concatenate([np.where(m, sc, -1.0) for m, sc in zip(stale, score, strict=True)])
-    if np.count_nonzero(flat > 0) <= budget:
+    scores = np.concatenate([sc[m] for m, sc in zip(stale, score, strict=True)])
+    if scores.size <= budget:
         return stale
-    # Exactly ``budget`` of them, whatever the ties.
-    pick = np.zeros(flat.size, dtype=bool)
-    pick[np.argpartition(flat, flat.size - budget)[flat.size - budget :]] = True
-    ends = np.cumsum([0] + [m.size for m in stale])
-    return [pick[lo:hi] & m for lo, hi, m in zip(ends[:-1], ends[1:], stale, strict=True)]
+    cut = np.partition(scores, scores.size - budget)[scores.size - budget]
+    # Exactly ``budget`` of them, whatever the ties at the cut.
+    ties = budget - int(np.count_nonzero(scores > cut))
+    picked = []
+    for m, sc in zip(stale, score, strict=True):
+        pick = m & (sc > cut)
+        at = np.flatnonzero(m & (sc == cut))[:ties]
+        pick[at] = True
+        ties -= at.size
+        picked.append(pick)
+    return picked

@@ -4,6 +4,7 @@ writes the colours when it is done. These tests switch it on in the bpy
 module, where it is off (``bpy.app.background``), and call ``poll`` in place
 of the timer."""
 
+import itertools
 from concurrent.futures import wait
 
 import bpy
@@ -150,3 +151,59 @@ def test_frame_changes_solve_at_once(ball):
     state = RUNTIME.find(ob.session_uid)
     assert state.job is None and RUNTIME.solves(ob.session_uid) == solves + 1
     assert np.abs(scenes.radiance(ob) - before).max() > 1e-3
+
+
+def test_a_budgeted_pose_settles_in_the_solves_after_it(monkeypatch):
+    """Incremental mode with a viewport budget: a pose is shown after a
+    solve that recomputes at most the budget; once the inputs stay still,
+    the solves after it (started by the timer) settle on what a solve
+    without a budget shows; then updates that change nothing solve
+    nothing."""
+    ob = scenes.sphere("A", subdivisions=3)
+    arm = scenes.rig(ob)
+    scenes.light("POINT", (0.0, -0.1, 0.3), 20.0, name="Key")
+    scenes.make_translucent(ob, preset="marble")
+    ob.waxwork.mode = "INCREMENTAL"
+    ob.waxwork.viewport_budget = 0
+    scenes.update()
+    monkeypatch.setattr(RUNTIME, "background", True)
+    uid = ob.session_uid
+    scenes.pose(arm, 0.8)
+    scenes.update()
+    assert _finish(ob) is None and RUNTIME.find(uid).deferred == 0
+    unbudgeted = scenes.radiance(ob).copy()
+    scenes.pose(arm, 0.0)
+    scenes.update()
+    _finish(ob)
+
+    ob.waxwork.viewport_budget = 300
+    solves, settles = RUNTIME.solves(uid), RUNTIME.counters["settle"]
+    monkeypatch.setattr(sync, "SETTLE_SECONDS", 3600.0)
+    scenes.pose(arm, 0.8)
+    scenes.update()
+    assert _finish(ob) is not None, "the timer runs on while links are left"
+    state = RUNTIME.find(uid)
+    first, left = scenes.radiance(ob).copy(), [state.deferred]
+    assert state.stats["recomputed"] <= 300 + state.stats["new_links"] and left[0] > 0
+    scenes.update()
+    assert state.job is None, "no settling while the inputs may still change, nor on the colours' own update"
+    monkeypatch.setattr(sync, "SETTLE_SECONDS", 0.0)
+    assert sync.poll() is not None and state.job is not None
+    while state.job is not None:
+        _finish(ob)
+        left.append(state.deferred)
+        assert len(left) < 200, left
+    assert left[-1] == 0 and all(a > b for a, b in itertools.pairwise(left)), left
+    assert RUNTIME.solves(uid) - solves == len(left) and RUNTIME.counters["settle"] - settles == len(left) - 1
+    settled = scenes.radiance(ob)
+
+    def error(colours):
+        """Largest difference per channel, relative to its brightest vertex
+        (the oracle's absolute budget is a fraction of the total)."""
+        return np.max(np.abs(colours - unbudgeted)[:, :3].max(axis=0) / unbudgeted[:, :3].max(axis=0))
+
+    # Kept coefficients may lag by a tenth of the tolerance.
+    assert error(settled) < 0.01 < error(first), (error(settled), error(first))
+    scenes.update()
+    assert state.job is None and RUNTIME.solves(uid) - solves == len(left)
+    assert RUNTIME.counters["errors"] == 0

@@ -113,6 +113,57 @@ def test_gather_matches(monkeypatch, c):
         np.testing.assert_allclose(a, b, rtol=1e-5)
 
 
+@pytest.mark.parametrize("hierarchy", ["clusters", "subdivision"])
+def test_node_geometry_matches(monkeypatch, hierarchy):
+    """Every node's area, centroid, normal, flatness, radius and second
+    moment, with a zero-area leaf and a folded pair among the faces."""
+    v, f = ball(3)
+    v = v.copy()
+    v[f[0, 1]] = v[f[0, 0]]
+    v[f[5, 2]] = v[f[5, 0]] + 0.5 * (v[f[5, 1]] - v[f[5, 0]])
+    s = SubsurfaceSolver(v, f, MARBLE, hierarchy=hierarchy)
+    a, b = both(monkeypatch, node_geometry, s.tree, s._triangles_mm)
+    assert hierarchy == "subdivision" or (a.area == 0).any()
+    for name in ("area", "centroid", "radius"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-9, err_msg=name)
+    # The numpy code's prefix sums lose a sliver's area (1e-15 mm^2) and
+    # cancel to about 1e-11 of the squared coordinates (mm^2), and a closed
+    # surface's area vector to about 1e-13 of its area, where its direction
+    # means nothing; the kernels sum directly.
+    sized = b.area > 1e-9 * b.area.max()
+    np.testing.assert_allclose(a.flatness[sized], b.flatness[sized], rtol=1e-9, atol=1e-12)
+    scale = np.abs(b.centroid).max() ** 2
+    np.testing.assert_allclose(a.second_moment[sized], b.second_moment[sized], rtol=1e-9, atol=1e-10 * scale)
+    oriented = b.flatness > 1e-9
+    np.testing.assert_allclose(a.normal[oriented], b.normal[oriented], rtol=1e-9, atol=1e-9)
+
+
+def test_concatenate_matches(monkeypatch):
+    """Merging the parts of an incremental solve (dead links among them, and
+    several epochs) gives the same links, coefficients and epochs, sorted by
+    receiver within runs, and the same radiosity."""
+    from .meshes import grid
+    from .test_subsurface import _bump
+
+    v, f = grid(16, size=60.0)
+    E = np.ones((len(f), 3))
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    s.face_radiosity(E)
+    for k in range(1, 5):
+        s.update_geometry(_bump(v, 0.5 * k))
+        B = s.face_radiosity(E)
+    parts = s._links
+    assert len(parts) > 2 and any(p.dead.any() for p in parts) and max(int(p.epoch.max()) for p in parts) > 0
+    a, b = both(monkeypatch, lk.concatenate, parts)
+    for name in ("recv", "emit", "bounds", "epoch", "cluster_coef", "leaf_coef"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.count == sum(p.count for p in parts) and not a.dead.any()
+    for run in range(len(lk.RUNS)):
+        r = a.recv[a.bounds[run] : a.bounds[run + 1]]
+        assert np.all(np.diff(r) >= 0)
+    np.testing.assert_allclose(s._evaluate([a], E), B, rtol=1e-5)
+
+
 def test_push_down_matches(monkeypatch, scene):
     _, _, tree, g = scene
     acc = np.random.default_rng(1).normal(size=(tree.n_nodes, 7, 3))

@@ -1,3 +1,5 @@
+import itertools
+
 import numpy as np
 import pytest
 
@@ -91,6 +93,37 @@ def test_incremental_recomputes_only_what_moved_and_respects_a_budget():
     assert s.stats["recomputed"] <= 50 + s.stats["new_links"] < s.stats["links"]
 
 
+def test_a_budgeted_update_settles_on_the_unbudgeted_answer():
+    """With a budget, an update leaves stale links for later (counted); the
+    solves after it, with no new geometry, recompute them stalest first,
+    each within the budget, until none are left and the answer is the
+    unbudgeted one; then a solve recomputes nothing."""
+    v, f = grid(16, size=60.0)
+    m = Material.preset("marble")
+    E = np.ones((len(f), 3))
+    w = _bump(v, 3.0)
+    free, budgeted = (SubsurfaceSolver(v, f, m, mode="incremental") for _ in range(2))
+    for s in (free, budgeted):
+        s.face_radiosity(E)
+        s.update_geometry(w)
+    expected = free.face_radiosity(E)
+    budgeted.update_budget = 200
+    B = budgeted.face_radiosity(E)
+    deferred = [budgeted.stats["deferred"]]
+    errors = [np.max(np.abs(B - expected) / expected)]
+    while deferred[-1]:
+        B = budgeted.face_radiosity(E)
+        assert budgeted.stats["recomputed"] <= 200 + budgeted.stats["new_links"]
+        deferred.append(budgeted.stats["deferred"])
+        errors.append(np.max(np.abs(B - expected) / expected))
+        assert len(deferred) < 100, deferred
+    assert len(deferred) > 3 and all(a > b for a, b in itertools.pairwise(deferred)), deferred
+    assert errors[0] > 1e-3 and errors[-1] < 1e-5, errors
+    budgeted.face_radiosity(E)
+    assert budgeted.stats["recomputed"] == 0 and budgeted.stats["deferred"] == 0
+    assert all(int(p.epoch[~p.dead].max(initial=0)) < budgeted._history.rows for p in budgeted._links)
+
+
 def test_incremental_relinks_only_stale_links_after_a_local_deformation():
     """A bump that grows in one corner, frame after frame: only the links it
     makes stale are re-tested (far fewer candidates than a full traversal),
@@ -110,9 +143,9 @@ def test_incremental_relinks_only_stale_links_after_a_local_deformation():
         assert s.stats["tested"] < 0.5 * full
         parts.append(s.stats["parts"])
         assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
-    # At most _MAX_PARTS + 1 parts, then merged into one (plus the new one).
+    # At most _MAX_PARTS + 1 parts, then merged into two (plus the new one).
     top = parts.index(max(parts))
-    assert max(parts) == _MAX_PARTS + 1 and top < len(parts) - 1 and parts[top + 1] <= 2, parts
+    assert max(parts) == _MAX_PARTS + 1 and top < len(parts) - 1 and parts[top + 1] <= 3, parts
 
 
 def test_incremental_stays_with_a_pose_that_keeps_bending():
@@ -190,9 +223,10 @@ def test_incremental_sees_a_part_that_moves_away_and_back():
 
 def test_incremental_history_stays_bounded(monkeypatch):
     """With room for four geometries, a bump growing over twelve frames keeps
-    at most three rows in use (the oldest links are recomputed when the
-    history is full), every live link's epoch names a row, and the answer
-    stays that of a from-scratch solve."""
+    at most three rows in use (when the history is full, the oldest links
+    are recomputed, except those between parts the bump never touched,
+    which move to the new row), every live link's epoch names a row, and the
+    answer stays that of a from-scratch solve."""
     import addon.solver.subsurface as subsurface
 
     monkeypatch.setattr(subsurface, "_HISTORY_ROWS", 4)
@@ -200,15 +234,21 @@ def test_incremental_history_stays_bounded(monkeypatch):
     E = np.ones((len(f), 3))
     s = SubsurfaceSolver(v, f, Material.preset("marble"), mode="incremental")
     s.face_radiosity(E)
-    rows = []
+    rows, turnovers = [], []
     for k in range(1, 13):
+        full = s._history.full
+        oldest = sum(int(np.count_nonzero(~p.dead & (p.epoch == 0))) for p in s._links)
         w = _bump(v, 0.2 * k)
         s.update_geometry(w)
         B = s.face_radiosity(E)
         rows.append(s._history.rows)
+        if full and oldest > len(f):
+            turnovers.append((oldest, s.stats["recomputed"]))
         assert all(int(p.epoch[~p.dead].max(initial=0)) < s._history.rows for p in s._links)
         assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
     assert max(rows) == 3 and rows.count(3) > 1, rows
+    # The bump covers a few percent of the grid: most of the oldest links keep their coefficients.
+    assert turnovers and all(recomputed < 0.2 * oldest for oldest, recomputed in turnovers), turnovers
 
 
 def _bump(v, height):
