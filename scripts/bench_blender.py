@@ -196,7 +196,7 @@ def main(argv):
     parser.add_argument("--rate-levels", type=int, default=3)
     parser.add_argument("--rate-triangles", type=int, default=30000)
     parser.add_argument("--stub-solver", action="store_true", help="part 2 with the stub solver too")
-    parser.add_argument("--budgets", nargs="*", type=int, default=[0, 200000], help="part 3's viewport budgets")
+    parser.add_argument("--budgets", nargs="*", type=int, default=[0, 100000, 200000], help="part 3's viewport budgets")
     parser.add_argument("--drag-seconds", type=float, default=6.0, help="part 3's drag")
     parser.add_argument("--tolerance", type=float, help="the objects' solver tolerance (default: the solver's)")
     args = parser.parse_args(argv)

@@ -1,7 +1,9 @@
 """Compiled per-link kernels (numba), used in place of the numpy code when
 numba can be imported: the oracle's test and the refinement rounds, far and
-near coefficients, the gather, the push-down and the incremental staleness,
-one link (or node) at a time in a loop.
+near coefficients, the gather, the push-down, node geometry, and for the
+incremental mode the staleness, the history's bookkeeping, the merge of
+link parts and the budget's priority, one link (or node) at a time in a
+loop.
 
 Each kernel computes what its numpy counterpart computes, named in its
 docstring; the numpy code stays the reference and the fallback (a Blender
@@ -643,6 +645,19 @@ def merge_write(recv, emit, epoch, bounds, dead, cluster_coef, leaf_coef, n, sta
 
 
 @_jit
+def motion(now, then, rows, z_v, out):
+    """``links.History.motion`` into ``out`` (rows, n): ``now`` (7, n) node
+    components, ``then`` (7, capacity, n) the history's."""
+    for h in range(rows):
+        for i in range(now.shape[1]):
+            shift = math.sqrt((now[0, i] - then[0, h, i]) ** 2 + (now[1, i] - then[1, h, i]) ** 2
+                              + (now[2, i] - then[2, h, i]) ** 2)  # fmt: skip
+            turn = math.sqrt((now[3, i] - then[3, h, i]) ** 2 + (now[4, i] - then[4, h, i]) ** 2
+                             + (now[5, i] - then[5, h, i]) ** 2)  # fmt: skip
+            out[h, i] = shift + abs(now[6, i] - then[6, h, i]) + z_v * turn
+
+
+@_jit
 def epoch_count(epoch, dead, count):
     """``links.History.compact``: add the live links of each epoch to ``count``."""
     for i in range(epoch.shape[0]):
@@ -655,6 +670,22 @@ def renumber_epochs(epoch, dead, renumber):
     """``links.History.compact``: epochs through ``renumber`` in place, dead links' 0."""
     for i in range(epoch.shape[0]):
         epoch[i] = 0 if dead[i] else renumber[epoch[i]]
+
+
+@_jit
+def priority(idx, score, recv, emit, kc, cluster_coef, leaf_coef, E_node, B_node, out):
+    """``SubsurfaceSolver._priority`` for the links ``idx`` (k,) of one
+    part: ``out[j]`` (k,) is ``score[idx[j]]`` times the largest over
+    channels of the link's value coefficient times its emitter's E over its
+    receiver's B."""
+    for j in range(idx.shape[0]):
+        i = idx[j]
+        r, e = recv[i], emit[i]
+        share = 0.0
+        for c in range(3):
+            coef = cluster_coef[0, c, i] if i < kc else leaf_coef[c, i - kc]
+            share = max(share, abs(coef) * E_node[e, c] / B_node[r, c])
+        out[j] = score[i] * share
 
 
 @_jit

@@ -730,6 +730,10 @@ class History:
     def motion(self, geom, material):
         """How far each node has moved since each row (rows, n), mm: centroid
         shift, radius change, and the poles' shift from its normal's turn."""
+        if compiled.ENABLED:
+            out = np.empty((self.rows, geom.centroid.shape[0]))
+            compiled.motion(components(geom), self.data, self.rows, float(material.z_v.max()), out)
+            return out
         d = components(geom)[:, None, :] - self.data[:, : self.rows]
         return (
             np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)

@@ -82,11 +82,12 @@ class SubsurfaceSolver:
     update_budget : int or None
         Incremental mode: most stale coefficients recomputed per solve (links
         new to the set, and the oldest links once the history of geometries
-        is full, come on top), stalest first. The stale links left
-        (``stats["deferred"]``) keep their coefficients, and the next solves
-        go on with them, geometry changed or not, until none are left: an
-        update's cost is bounded, and repeated solves settle on the
-        unbudgeted answer (the paper's bound on form factors per frame).
+        is full, come on top), those that matter most first
+        (``_priority``). The stale links left (``stats["deferred"]``) keep
+        their coefficients, and the next solves go on with them, geometry
+        changed or not, until none are left: an update's cost is bounded,
+        and repeated solves settle on the unbudgeted answer (the paper's
+        bound on form factors per frame).
     near_field : {"form factor", "point"}
         How near links are integrated: the semi-analytic form factor, or (for
         comparison, as in the paper's Table 5) one point sample at the
@@ -258,7 +259,7 @@ class SubsurfaceSolver:
         self._link_stats = self._stats([links], tested, t_refine, seconds, links.count, links.count)
         return [links]
 
-    def _relink(self, parts):
+    def _relink(self, parts, E_leaf):
         """Incremental: links for the moved geometry from the kept ``parts``
         (a list of ``Links``). Stale links are those whose nodes moved enough
         since their coefficients were computed (their epoch's geometry) to
@@ -289,7 +290,8 @@ class SubsurfaceSolver:
         if self.update_budget is None and n_stale > 0.5 * n_live:
             return self._link()
         if self.update_budget is not None:
-            stale = _budget(stale, score, int(self.update_budget))
+            priority = self._priority(parts, stale, score, E_leaf)
+            stale = _budget(stale, priority, int(self.update_budget))
             self._deferred = n_stale - sum(int(np.count_nonzero(m)) for m in stale)
         # A solve that goes on with deferred links has its geometry's row already.
         full = self._moved and history.full
@@ -309,6 +311,30 @@ class SubsurfaceSolver:
         history.compact(parts)
         return parts
 
+    def _priority(self, parts, stale, score, E_leaf):
+        """Per part, the stale links (indices) and their staleness times
+        their share of their receiver's radiosity (the largest over
+        channels; from the last solve's B and this one's irradiance): what a
+        budget recomputes first."""
+        E_node = pull_up(self.tree, self.geom, E_leaf)
+        B_node = pull_up(self.tree, self.geom, self._B_leaf[self._slot])
+        B_node += 1e-3 * B_node.max(axis=0) + 1e-30
+        out = []
+        for p, m, sc in zip(parts, stale, score, strict=True):
+            idx = np.flatnonzero(m)
+            kc = int(p.bounds[2])
+            if compiled.ENABLED:
+                pr = np.empty(idx.size)
+                compiled.priority(idx, sc, p.recv, p.emit, kc, p.cluster_coef, p.leaf_coef, E_node, B_node, pr)
+            else:
+                cluster = idx < kc
+                coef = np.empty((idx.size, 3))
+                coef[cluster] = p.cluster_coef[0, :, idx[cluster]]
+                coef[~cluster] = p.leaf_coef[:, idx[~cluster] - kc].T
+                pr = sc[idx] * np.max(np.abs(coef) * E_node[p.emit[idx]] / B_node[p.recv[idx]], axis=1)
+            out.append((idx, pr))
+        return out
+
     def _staleness(self, links, motion, limit, idx=None):
         """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
         (``links.link_staleness``)."""
@@ -327,8 +353,8 @@ class SubsurfaceSolver:
 
     def _relink_stale(self, parts, stale, now):
         """Re-test the stale links only (at most ``update_budget`` of them,
-        stalest first; the rest keep their coefficients until a later
-        update): those the oracle still accepts with the same emitter rule get
+        those that matter most first; the rest keep their coefficients until
+        a later solve): those the oracle still accepts with the same emitter rule get
         new coefficients in place; the others are dropped and refined again
         from themselves, and the links that result form a new part. Links
         that could now be coarser stay as they are (they are accurate, only
@@ -404,15 +430,16 @@ class SubsurfaceSolver:
             "face_groups": self.face_groups,
         }
         t0 = time.perf_counter()
+        E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
         parts = self._links
         if self.mode == "on-the-fly" or parts is None or (self._moved and self.mode == "render"):
             parts = self._link()
         elif self._moved or self._deferred:
-            parts = self._relink(parts)
+            parts = self._relink(parts, E_leaf)
         self._moved = False
         self._links = None if self.mode == "on-the-fly" else parts
         t1 = time.perf_counter()
-        B = self._evaluate(parts, E, per_leaf)
+        B = self._evaluate(parts, E_leaf, per_leaf)
         t2 = time.perf_counter()
         self.stats.update(
             self._link_stats,
@@ -434,8 +461,8 @@ class SubsurfaceSolver:
         self._geometry_seconds = 0.0
         return B
 
-    def _evaluate(self, parts, E, per_leaf=False):
-        E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
+    def _evaluate(self, parts, E_leaf, per_leaf=False):
+        """B per input face (or per leaf) from ``E_leaf`` (L, 3) per leaf triangle."""
         n, L = self.tree.n_nodes, self.tree.n_leaves
         # In the coefficients' precision (a mixed product is twice as slow),
         # scaled to at most 1 so that no irradiance overflows or underflows it.
@@ -540,18 +567,21 @@ def _merge(parts):
     return [parts[big], lk.concatenate(parts[:big] + parts[big + 1 :])]
 
 
-def _budget(stale, score, budget):
-    """The ``budget`` stalest (by ``score``) of the stale links (masks per part)."""
-    scores = np.concatenate([sc[m] for m, sc in zip(stale, score, strict=True)])
+def _budget(stale, ranked, budget):
+    """The ``budget`` links of highest priority among the stale ones (masks
+    per part); ``ranked``: per part, the stale links' indices and
+    priorities (``SubsurfaceSolver._priority``)."""
+    scores = np.concatenate([pr for _, pr in ranked])
     if scores.size <= budget:
         return stale
     cut = np.partition(scores, scores.size - budget)[scores.size - budget]
     # Exactly ``budget`` of them, whatever the ties at the cut.
     ties = budget - int(np.count_nonzero(scores > cut))
     picked = []
-    for m, sc in zip(stale, score, strict=True):
-        pick = m & (sc > cut)
-        at = np.flatnonzero(m & (sc == cut))[:ties]
+    for m, (idx, pr) in zip(stale, ranked, strict=True):
+        pick = np.zeros_like(m)
+        pick[idx[pr > cut]] = True
+        at = idx[pr == cut][:ties]
         pick[at] = True
         ties -= at.size
         picked.append(pick)

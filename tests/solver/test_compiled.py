@@ -164,6 +164,47 @@ def test_concatenate_matches(monkeypatch):
     np.testing.assert_allclose(s._evaluate([a], E), B, rtol=1e-5)
 
 
+def test_budget_priority_matches(monkeypatch):
+    """The priority a budget ranks stale links by (staleness times share of
+    the receiver's radiosity), on an incremental solve's parts."""
+    from .meshes import grid
+    from .test_subsurface import _bump
+
+    v, f = grid(16, size=60.0)
+    E = np.random.default_rng(2).uniform(0.5, 1.5, (len(f), 3))
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    s.face_radiosity(E)
+    s.update_geometry(_bump(v, 2.0))
+    parts = s._links
+    rng = np.random.default_rng(3)
+    stale = [rng.random(p.recv.shape[0]) < 0.3 for p in parts]
+    score = [rng.random(p.recv.shape[0]) for p in parts]
+    a, b = both(monkeypatch, s._priority, parts, stale, score, E)
+    for (ia, pa), (ib, pb) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(ia, ib)
+        np.testing.assert_allclose(pa, pb, rtol=1e-6)
+        assert pa.size and (pa > 0).mean() > 0.9
+
+
+def test_history_motion_matches(monkeypatch):
+    """Each node's motion since each kept geometry (the staleness' input)."""
+    from .meshes import grid
+    from .test_subsurface import _bump
+
+    v, f = grid(16, size=60.0)
+    E = np.ones((len(f), 3))
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    s.face_radiosity(E)
+    for k in range(1, 4):
+        s.update_geometry(_bump(v, 0.7 * k))
+        s.face_radiosity(E)
+    s.update_geometry(_bump(v, 3.0) * 1.01)
+    assert s._history.rows > 1
+    a, b = both(monkeypatch, s._history.motion, s.geom, MARBLE)
+    assert a.shape == b.shape == (s._history.rows, s.tree.n_nodes) and a.max() > 0
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
 def test_push_down_matches(monkeypatch, scene):
     _, _, tree, g = scene
     acc = np.random.default_rng(1).normal(size=(tree.n_nodes, 7, 3))

@@ -95,7 +95,7 @@ def test_incremental_recomputes_only_what_moved_and_respects_a_budget():
 
 def test_a_budgeted_update_settles_on_the_unbudgeted_answer():
     """With a budget, an update leaves stale links for later (counted); the
-    solves after it, with no new geometry, recompute them stalest first,
+    solves after it, with no new geometry, recompute them, those that matter most first,
     each within the budget, until none are left and the answer is the
     unbudgeted one; then a solve recomputes nothing."""
     v, f = grid(16, size=60.0)
