@@ -439,6 +439,11 @@ def poll():
         scene = bpy.context.scene
         view_layer = bpy.context.view_layer or scene.view_layers[0]
         sync(scene, view_layer.depsgraph, "catch_up" if again else "settle")
+        if not again:
+            # What this could not settle (hidden, failed, in Edit Mode) waits for the next change.
+            for state in RUNTIME.objects.values():
+                if state.job is None:
+                    state.deferred = 0
     for window in getattr(bpy.context.window_manager, "windows", ()):
         for area in window.screen.areas:
             if area.type == "PROPERTIES":

@@ -207,3 +207,27 @@ def test_a_budgeted_pose_settles_in_the_solves_after_it(monkeypatch):
     scenes.update()
     assert state.job is None and RUNTIME.solves(uid) - solves == len(left)
     assert RUNTIME.counters["errors"] == 0
+
+
+def test_links_left_on_a_hidden_object_do_not_keep_the_timer(monkeypatch):
+    """An object hidden before its deferred links settle: one settling pass
+    finds nothing to solve, and the timer stops."""
+    ob = scenes.sphere("A", subdivisions=3)
+    arm = scenes.rig(ob)
+    scenes.light("POINT", (0.0, -0.1, 0.3), 20.0, name="Key")
+    scenes.make_translucent(ob, preset="marble")
+    ob.waxwork.mode = "INCREMENTAL"
+    ob.waxwork.viewport_budget = 300
+    scenes.update()
+    monkeypatch.setattr(RUNTIME, "background", True)
+    monkeypatch.setattr(sync, "SETTLE_SECONDS", 0.0)
+    scenes.pose(arm, 0.8)
+    scenes.update()
+    state = RUNTIME.find(ob.session_uid)
+    wait([state.job])
+    ob.hide_viewport = True
+    scenes.update()
+    solves = RUNTIME.solves(ob.session_uid)
+    sync.poll()
+    assert state.job is None and state.deferred == 0 and RUNTIME.solves(ob.session_uid) == solves + 1
+    assert sync.poll() is None
