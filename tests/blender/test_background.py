@@ -153,20 +153,28 @@ def test_frame_changes_solve_at_once(ball):
     assert np.abs(scenes.radiance(ob) - before).max() > 1e-3
 
 
+def _rigged(budget, monkeypatch):
+    """A rigged translucent sphere (320 triangles) under a point light in
+    incremental mode with viewport budget ``budget``, first solved at once;
+    then viewport solves go to the background."""
+    ob = scenes.sphere("A", subdivisions=3)
+    arm = scenes.rig(ob)
+    scenes.light("POINT", (0.0, -0.1, 0.3), 20.0, name="Key")
+    scenes.make_translucent(ob, preset="marble")
+    ob.waxwork.mode = "INCREMENTAL"
+    ob.waxwork.viewport_budget = budget
+    scenes.update()
+    monkeypatch.setattr(RUNTIME, "background", True)
+    return ob, arm
+
+
 def test_a_budgeted_pose_settles_in_the_solves_after_it(monkeypatch):
     """Incremental mode with a viewport budget: a pose is shown after a
     solve that recomputes at most the budget; once the inputs stay still,
     the solves after it (started by the timer) settle on what a solve
     without a budget shows; then updates that change nothing solve
     nothing."""
-    ob = scenes.sphere("A", subdivisions=3)
-    arm = scenes.rig(ob)
-    scenes.light("POINT", (0.0, -0.1, 0.3), 20.0, name="Key")
-    scenes.make_translucent(ob, preset="marble")
-    ob.waxwork.mode = "INCREMENTAL"
-    ob.waxwork.viewport_budget = 0
-    scenes.update()
-    monkeypatch.setattr(RUNTIME, "background", True)
+    ob, arm = _rigged(0, monkeypatch)
     uid = ob.session_uid
     scenes.pose(arm, 0.8)
     scenes.update()
@@ -212,14 +220,7 @@ def test_a_budgeted_pose_settles_in_the_solves_after_it(monkeypatch):
 def test_links_left_on_a_hidden_object_do_not_keep_the_timer(monkeypatch):
     """An object hidden before its deferred links settle: one settling pass
     finds nothing to solve, and the timer stops."""
-    ob = scenes.sphere("A", subdivisions=3)
-    arm = scenes.rig(ob)
-    scenes.light("POINT", (0.0, -0.1, 0.3), 20.0, name="Key")
-    scenes.make_translucent(ob, preset="marble")
-    ob.waxwork.mode = "INCREMENTAL"
-    ob.waxwork.viewport_budget = 300
-    scenes.update()
-    monkeypatch.setattr(RUNTIME, "background", True)
+    ob, arm = _rigged(300, monkeypatch)
     monkeypatch.setattr(sync, "SETTLE_SECONDS", 0.0)
     scenes.pose(arm, 0.8)
     scenes.update()

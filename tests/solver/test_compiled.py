@@ -138,20 +138,28 @@ def test_node_geometry_matches(monkeypatch, hierarchy):
     np.testing.assert_allclose(a.normal[oriented], b.normal[oriented], rtol=1e-9, atol=1e-9)
 
 
-def test_concatenate_matches(monkeypatch):
-    """Merging the parts of an incremental solve (dead links among them, and
-    several epochs) gives the same links, coefficients and epochs, sorted by
-    receiver within runs, and the same radiosity."""
+def _bumped(steps, height, E=None):
+    """An incremental solver on a grid whose corner a bump raises by
+    ``height`` mm more at each of ``steps`` solves (parts, dead links and
+    several epochs kept); with its irradiance and last B."""
     from .meshes import grid
     from .test_subsurface import _bump
 
     v, f = grid(16, size=60.0)
-    E = np.ones((len(f), 3))
+    E = np.ones((len(f), 3)) if E is None else E(len(f))
     s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
-    s.face_radiosity(E)
-    for k in range(1, 5):
-        s.update_geometry(_bump(v, 0.5 * k))
+    B = s.face_radiosity(E)
+    for k in range(1, steps + 1):
+        s.update_geometry(_bump(v, height * k))
         B = s.face_radiosity(E)
+    return s, v, E, B
+
+
+def test_concatenate_matches(monkeypatch):
+    """Merging the parts of an incremental solve (dead links among them, and
+    several epochs) gives the same links, coefficients and epochs, sorted by
+    receiver within runs, and the same radiosity."""
+    s, _, E, B = _bumped(4, 0.5)
     parts = s._links
     assert len(parts) > 2 and any(p.dead.any() for p in parts) and max(int(p.epoch.max()) for p in parts) > 0
     a, b = both(monkeypatch, lk.concatenate, parts)
@@ -167,13 +175,9 @@ def test_concatenate_matches(monkeypatch):
 def test_budget_priority_matches(monkeypatch):
     """The priority a budget ranks stale links by (staleness times share of
     the receiver's radiosity), on an incremental solve's parts."""
-    from .meshes import grid
     from .test_subsurface import _bump
 
-    v, f = grid(16, size=60.0)
-    E = np.random.default_rng(2).uniform(0.5, 1.5, (len(f), 3))
-    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
-    s.face_radiosity(E)
+    s, v, E, _ = _bumped(0, 0.0, lambda F: np.random.default_rng(2).uniform(0.5, 1.5, (F, 3)))
     s.update_geometry(_bump(v, 2.0))
     parts = s._links
     rng = np.random.default_rng(3)
@@ -188,16 +192,9 @@ def test_budget_priority_matches(monkeypatch):
 
 def test_history_motion_matches(monkeypatch):
     """Each node's motion since each kept geometry (the staleness' input)."""
-    from .meshes import grid
     from .test_subsurface import _bump
 
-    v, f = grid(16, size=60.0)
-    E = np.ones((len(f), 3))
-    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
-    s.face_radiosity(E)
-    for k in range(1, 4):
-        s.update_geometry(_bump(v, 0.7 * k))
-        s.face_radiosity(E)
+    s, v, _, _ = _bumped(3, 0.7)
     s.update_geometry(_bump(v, 3.0) * 1.01)
     assert s._history.rows > 1
     a, b = both(monkeypatch, s._history.motion, s.geom, MARBLE)
