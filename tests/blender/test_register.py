@@ -1,6 +1,8 @@
 """Registration leaves nothing behind, and the built zip installs, works and
 uninstalls cleanly in a fresh Blender session."""
 
+import importlib.util
+import platform
 import subprocess
 import sys
 import textwrap
@@ -108,7 +110,7 @@ CHILD = textwrap.dedent(
 def test_installed_zip_works_and_disables_cleanly(tmp_path):
     from scripts.build_extension import build
 
-    zip_path = build(tmp_path / "dist")
+    (zip_path,) = build(tmp_path / "dist")
     user = tmp_path / "user"
     user.mkdir()
     out = subprocess.run(
@@ -125,3 +127,52 @@ def test_installed_zip_works_and_disables_cleanly(tmp_path):
     assert lines["PROPERTY"] == "False"
     assert lines["TYPES"] == "[]"
     assert (user / "extensions" / "user_default" / "waxwork" / "blender_manifest.toml").is_file()
+
+
+WHEELS_CHILD = textwrap.dedent(
+    """
+    import os, sys
+    os.environ["BLENDER_USER_RESOURCES"] = sys.argv[2]
+    import bpy
+
+    bpy.ops.extensions.package_install_files(filepath=sys.argv[1], repo="user_default", enable_on_install=True)
+    from bl_ext.user_default.waxwork.solver import compiled
+
+    print("ENABLED", compiled.ENABLED)
+    print("NUMBA", compiled.numba.__file__ if compiled.numba else "")
+    sys.stdout.flush()
+    os._exit(0)  # the bpy 4.x modules may crash or hang at exit (docs/blender.md)
+    """
+)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not (sys.platform == "linux" and platform.machine() == "x86_64"), reason="numba's wheels are tested on linux-x64"
+)
+def test_a_zip_with_numba_installs_the_wheels_for_its_python(tmp_path):
+    """The zip built ``--with-numba`` carries numba's wheels; Blender installs
+    those for its own Python with the extension, and the solver's kernels
+    run compiled (with the bpy 4.2 environment, which has no numba, from
+    those wheels)."""
+    from scripts.build_extension import build
+
+    had_numba = importlib.util.find_spec("numba") is not None
+    (zip_path,) = build(tmp_path / "dist", ("linux-x64",), ROOT / ".cache" / "wheels")
+    user = tmp_path / "user"
+    user.mkdir()
+    out = subprocess.run(
+        [sys.executable, "-c", WHEELS_CHILD, str(zip_path), str(user)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    lines = dict(line.split(" ", 1) for line in out.stdout.splitlines() if line.split(" ", 1)[0].isupper())
+    version = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    installed = user / "extensions" / ".local" / "lib" / version / "site-packages"
+    assert (installed / "numba").is_dir() and (installed / "llvmlite").is_dir(), out.stdout
+    assert lines["ENABLED"] == "True", out.stdout
+    if not had_numba:
+        assert lines["NUMBA"].startswith(str(installed)), lines["NUMBA"]
