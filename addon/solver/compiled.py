@@ -857,6 +857,64 @@ def node_geometry(sums, own, leaf_lo, leaf_hi, first, last, area, centroid, norm
 
 
 @_jit
+def face_frames(v, faces, degenerate_area, centroid, normal, live, first, last):
+    """``irradiance._face_frames`` for triangles [first, last) over vertices
+    ``v``: centroids and unit normals (F, 3), and whether each has a usable
+    normal."""
+    for t in range(first, last):
+        a, b, c = faces[t, 0], faces[t, 1], faces[t, 2]
+        e1x, e1y, e1z = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+        e2x, e2y, e2z = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+        area2 = math.sqrt(nx * nx + ny * ny + nz * nz)
+        scale = max(e1x * e1x + e1y * e1y + e1z * e1z, e2x * e2x + e2y * e2y + e2z * e2z)
+        live[t] = area2 > degenerate_area * scale
+        inv = 1.0 / area2 if live[t] else 1.0
+        normal[t, 0], normal[t, 1], normal[t, 2] = nx * inv, ny * inv, nz * inv
+        for k in range(3):
+            centroid[t, k] = (v[a, k] + v[b, k] + v[c, k]) / 3.0
+
+
+@_jit
+def _transmittance(eta, cos_theta):
+    """``fresnel.F_t`` for one cosine; 1 when ``eta`` is 0 (no boundary)."""
+    if eta == 0.0:
+        return 1.0
+    cos_i = min(max(cos_theta, 0.0), 1.0)
+    cos_t = math.sqrt(max(1.0 - (1.0 - cos_i * cos_i) / (eta * eta), 0.0))
+    den_s, den_p = cos_i + eta * cos_t, eta * cos_i + cos_t
+    r_s = (cos_i - eta * cos_t) / den_s if den_s > 0.0 else 1.0
+    r_p = (eta * cos_i - cos_t) / den_p if den_p > 0.0 else 1.0
+    return 1.0 - 0.5 * (r_s * r_s + r_p * r_p)
+
+
+# fmt: off
+@_jit
+def point_scale(points, normals, position, radius2, soft, spot, direction, cos_half, width, eta, out, first,
+                last):
+# fmt: on
+    """``irradiance.point_irradiance`` without the colour, for points
+    [first, last): ``out`` (m,) E per unit intensity (``radius2`` the
+    light's radius squared, ``spot`` whether a cone with ``cos_half`` and
+    blend ``width``; ``eta`` 0 for no Fresnel factor)."""
+    for i in range(first, last):
+        x, y, z = position[0] - points[i, 0], position[1] - points[i, 1], position[2] - points[i, 2]
+        d2 = x * x + y * y + z * z
+        inv_d = 1.0 / math.sqrt(max(d2, 1e-300))
+        cos_theta = (x * normals[i, 0] + y * normals[i, 1] + z * normals[i, 2]) * inv_d
+        falloff = 1.0 / (d2 + radius2) if soft else 1.0 / max(d2, 1e-300)
+        scale = max(cos_theta, 0.0) * falloff
+        if spot:
+            cos_axis = -(x * direction[0] + y * direction[1] + z * direction[2]) * inv_d
+            if width > 0.0:
+                u = min(max((cos_axis - cos_half) / width, 0.0), 1.0)
+                scale *= u * u * (3.0 - 2.0 * u)
+            elif not cos_axis > cos_half:
+                scale = 0.0
+        out[i] = scale * _transmittance(eta, cos_theta)
+
+
+@_jit
 def rasterize_depth(x, y, q, corners, res, perspective, buf):
     """``irradiance._rasterize_depth`` into ``buf`` (res * res,) float32, +inf
     where nothing covers: per triangle, the texels of its bounding box whose

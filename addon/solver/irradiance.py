@@ -12,6 +12,7 @@ strength 1 shows its colour. A white diffuse surface therefore renders as
 ``E / pi``.
 """
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -141,6 +142,16 @@ def point_irradiance(points, normals, light, eta=None):
     The spot cone attenuates by ``smoothstep((cos - cos_half) / ((1 - cos_half) blend))``
     of the direction from the light's centre (``kernel/light/spot.h``).
     """
+    if compiled.ENABLED:
+        points, normals = np.ascontiguousarray(points), np.ascontiguousarray(normals)
+        scale = np.empty(len(points))
+        spot = light.kind == "SPOT"
+        width = (1.0 - light.cos_half_angle) * light.blend
+        args = (light.position, light.radius**2, light.soft_falloff, spot, light.direction, light.cos_half_angle)
+        compiled.parallel_map(
+            lambda lo, hi: compiled.point_scale(points, normals, *args, width, eta or 0.0, scale, lo, hi), len(points)
+        )
+        return scale[:, None] * light.color
     # By coordinate rows: fast when the caller passes transposed (3, m)
     # arrays, as face_irradiance does.
     x, y, z = (light.position[k] - points[:, k] for k in range(3))
@@ -237,6 +248,7 @@ def ellipse_corners(center, axis_u, axis_v, sides=ELLIPSE_SIDES):
     return center + r * (np.cos(t)[:, None] * axis_u + np.sin(t)[:, None] * axis_v)
 
 
+@functools.lru_cache(maxsize=64)
 def hemispherical_transmittance(eta):
     """``2 * integral_0^1 F_t(eta, mu) mu dmu``: the fraction of uniform
     incident radiance that enters (1 for ``eta`` None). Gauss-Legendre, 64
@@ -525,6 +537,14 @@ def _face_frames(vertices, faces):
     (3, F) rows: computed by rows, this takes a fifth of the time of
     ``mesh.face_geometry`` on 63K triangles (strided (F, 3) columns made every
     operation several times slower)."""
+    if compiled.ENABLED:
+        vertices, faces = np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces)
+        F = len(faces)
+        centroid, normal, live = np.empty((F, 3)), np.empty((F, 3)), np.empty(F, dtype=bool)
+        compiled.parallel_map(
+            lambda lo, hi: compiled.face_frames(vertices, faces, DEGENERATE_AREA, centroid, normal, live, lo, hi), F
+        )
+        return centroid, normal, live
     columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).T)
     corners = np.ascontiguousarray(faces.T)
     ax, bx, cx = np.take(columns[0], corners)

@@ -309,3 +309,31 @@ def test_a_kernel_that_fails_hands_over_to_the_numpy_code(monkeypatch):
     v, f = ball(2)
     B = SubsurfaceSolver(v, f, MARBLE).face_radiosity(sun(v, f))
     assert np.all(np.isfinite(B)) and B.min() > 0
+
+
+def test_face_irradiance_matches(monkeypatch):
+    """Face frames and point, spot (smooth and hard edge) and sun light, with
+    and without Fresnel transmittance, soft falloff or not, on a ball with
+    degenerate faces (zero E) and receivers facing away (zero E)."""
+    from addon.solver.irradiance import Light, face_irradiance
+
+    v, f = ball(3)
+    v = v.copy()
+    v[f[0, 1]] = v[f[0, 0]]
+    v[f[3, 2]] = v[f[3, 0]] + 1e-9 * (v[f[3, 1]] - v[f[3, 0]])
+    up = np.array([0.0, 0.0, -1.0])
+    lights = [
+        Light("POINT", np.array([1.0, 0.5, 0.2]) * 1e3, position=np.array([0.0, 20.0, 90.0]), radius=5.0),
+        Light("POINT", np.array([1.0, 1.0, 1.0]) * 1e3, position=np.array([60.0, 0.0, 0.0]), soft_falloff=False),
+        Light(
+            "SPOT", np.full(3, 2e3), position=np.array([0.0, 0.0, 120.0]), direction=up, cos_half_angle=0.95, blend=0.3
+        ),
+        Light(
+            "SPOT", np.full(3, 2e3), position=np.array([0.0, 0.0, 120.0]), direction=up, cos_half_angle=0.97, blend=0.0
+        ),
+        Light("SUN", np.array([3.0, 2.0, 1.0]), direction=np.array([0.6, 0.0, -0.8])),
+    ]
+    for eta in (None, 1.3):
+        a, b = both(monkeypatch, face_irradiance, v, f, lights, None, eta, 0)
+        assert (a[0] == 0).all() and (a[3] == 0).all() and (a == 0).any(axis=1).sum() > 10 and a.max() > 0
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15 * b.max())
