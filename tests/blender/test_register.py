@@ -106,22 +106,30 @@ CHILD = textwrap.dedent(
 )
 
 
+def _install_in_a_fresh_session(script, zip_path, tmp_path):
+    """Run ``script`` (which installs ``zip_path``) in a new Python with
+    isolated user resources; returns their folder, the process and its
+    upper-case ``KEY value`` lines."""
+    user = tmp_path / "user"
+    user.mkdir()
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(zip_path), str(user)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    lines = dict(line.split(" ", 1) for line in out.stdout.splitlines() if line.split(" ", 1)[0].isupper())
+    return user, out, lines
+
+
 @pytest.mark.slow
 def test_installed_zip_works_and_disables_cleanly(tmp_path):
     from scripts.build_extension import build
 
     (zip_path,) = build(tmp_path / "dist")
-    user = tmp_path / "user"
-    user.mkdir()
-    out = subprocess.run(
-        [sys.executable, "-c", CHILD, str(zip_path), str(user)],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    lines = dict(line.split(" ", 1) for line in out.stdout.splitlines() if line.split(" ", 1)[0].isupper())
+    user, out, lines = _install_in_a_fresh_session(CHILD, zip_path, tmp_path)
     assert float(lines["MAX"]) > 0.1, out.stdout
     assert lines["HANDLERS"] == "[]"
     assert lines["PROPERTY"] == "False"
@@ -159,17 +167,7 @@ def test_a_zip_with_numba_installs_the_wheels_for_its_python(tmp_path):
 
     had_numba = importlib.util.find_spec("numba") is not None
     (zip_path,) = build(tmp_path / "dist", ("linux-x64",), ROOT / ".cache" / "wheels")
-    user = tmp_path / "user"
-    user.mkdir()
-    out = subprocess.run(
-        [sys.executable, "-c", WHEELS_CHILD, str(zip_path), str(user)],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    lines = dict(line.split(" ", 1) for line in out.stdout.splitlines() if line.split(" ", 1)[0].isupper())
+    user, out, lines = _install_in_a_fresh_session(WHEELS_CHILD, zip_path, tmp_path)
     version = f"python{sys.version_info.major}.{sys.version_info.minor}"
     installed = user / "extensions" / ".local" / "lib" / version / "site-packages"
     assert (installed / "numba").is_dir() and (installed / "llvmlite").is_dir(), out.stdout
