@@ -21,6 +21,7 @@ macOS on Intel: there, the first zip.
 """
 
 import argparse
+import json
 import shutil
 import subprocess
 import sys
@@ -29,8 +30,9 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# The compiled kernels' packages (as requirements-dev.txt pins them).
-NUMBA = ("numba==0.68.1", "llvmlite==0.50.0")
+sys.path.insert(0, str(ROOT / "scripts"))
+from install_numba import PACKAGES as NUMBA  # noqa: E402  (the pins, one place)
+
 # Blender's platform names: the wheel platform tags pip may pick for each,
 # the Pythons (Blender 4.2-4.5: 3.11, 5.x: 3.13) numba has wheels for there,
 # and how a downloaded wheel's platform tag begins and ends.
@@ -56,8 +58,7 @@ def numba_wheels(platform, folder):
     wheels = []
     for version in pythons:
         tag = "cp" + version.replace(".", "")
-        have = [w for w in folder.glob(f"*-{tag}-*.whl") if _for_platform(w, platform)]
-        if len(have) < len(NUMBA):
+        if len(_cached(folder, tag, platform)) < len(NUMBA):
             cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--no-deps", "--only-binary=:all:"]
             cmd += [f"--platform={p}" for p in tags]
             cmd += ["--python-version", version, "--implementation", "cp", "--dest", str(folder), *NUMBA]
@@ -65,9 +66,15 @@ def numba_wheels(platform, folder):
                 raise SystemExit(
                     f"build_extension: could not download {' '.join(NUMBA)} for {platform}, Python {version}"
                 )
-            have = [w for w in folder.glob(f"*-{tag}-*.whl") if _for_platform(w, platform)]
-        wheels += sorted(have)
+        wheels += sorted(_cached(folder, tag, platform))
     return wheels
+
+
+def _cached(folder, tag, platform):
+    """The wheels of ``NUMBA``'s pinned versions for Python ``tag`` (cp311)
+    and ``platform`` in ``folder``."""
+    names = tuple(pin.replace("==", "-") + f"-{tag}-" for pin in NUMBA)
+    return [w for w in folder.glob("*.whl") if w.name.startswith(names) and _for_platform(w, platform)]
 
 
 def _for_platform(wheel, platform):
@@ -97,7 +104,7 @@ def build(output_dir, numba_platforms=(), wheel_cache=None):
                 for wheel in numba_wheels(platform, cache):
                     shutil.copy2(wheel, stage / "wheels" / wheel.name)
             names = sorted(w.name for w in (stage / "wheels").iterdir())
-            text += f"\nplatforms = {list(numba_platforms)!r}\n".replace("'", '"')
+            text += f"\nplatforms = {json.dumps(list(numba_platforms))}\n"
             text += "wheels = [\n" + "".join(f'  "./wheels/{n}",\n' for n in names) + "]\n"
             command.append("--split-platforms")
         (stage / "blender_manifest.toml").write_text(text)

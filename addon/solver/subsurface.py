@@ -259,7 +259,7 @@ class SubsurfaceSolver:
         self._link_stats = self._stats([links], tested, t_refine, seconds, links.count, links.count)
         return [links]
 
-    def _relink(self, parts, E_leaf):
+    def _relink(self, parts, E_node):
         """Incremental: links for the moved geometry from the kept ``parts``
         (a list of ``Links``). Stale links are those whose nodes moved enough
         since their coefficients were computed (their epoch's geometry) to
@@ -289,8 +289,10 @@ class SubsurfaceSolver:
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
         if self.update_budget is None and n_stale > 0.5 * n_live:
             return self._link()
+        # Without a budget every stale link is recomputed, deferred ones included.
+        self._deferred = 0
         if self.update_budget is not None:
-            priority = self._priority(parts, stale, score, E_leaf)
+            priority = self._priority(parts, stale, score, E_node)
             stale = _budget(stale, priority, int(self.update_budget))
             self._deferred = n_stale - sum(int(np.count_nonzero(m)) for m in stale)
         # A solve that goes on with deferred links has its geometry's row already.
@@ -311,12 +313,11 @@ class SubsurfaceSolver:
         history.compact(parts)
         return parts
 
-    def _priority(self, parts, stale, score, E_leaf):
+    def _priority(self, parts, stale, score, E_node):
         """Per part, the stale links (indices) and their staleness times
         their share of their receiver's radiosity (the largest over
-        channels; from the last solve's B and this one's irradiance): what a
-        budget recomputes first."""
-        E_node = pull_up(self.tree, self.geom, E_leaf)
+        channels; from the last solve's B and this solve's irradiance
+        ``E_node`` (n, 3) at the nodes): what a budget recomputes first."""
         B_node = pull_up(self.tree, self.geom, self._B_leaf[self._slot])
         B_node += 1e-3 * B_node.max(axis=0) + 1e-30
         out = []
@@ -431,15 +432,16 @@ class SubsurfaceSolver:
         }
         t0 = time.perf_counter()
         E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
+        E_node = pull_up(self.tree, self.geom, E_leaf)
         parts = self._links
         if self.mode == "on-the-fly" or parts is None or (self._moved and self.mode == "render"):
             parts = self._link()
         elif self._moved or self._deferred:
-            parts = self._relink(parts, E_leaf)
+            parts = self._relink(parts, E_node)
         self._moved = False
         self._links = None if self.mode == "on-the-fly" else parts
         t1 = time.perf_counter()
-        B = self._evaluate(parts, E_leaf, per_leaf)
+        B = self._evaluate(parts, E_node, per_leaf)
         t2 = time.perf_counter()
         self.stats.update(
             self._link_stats,
@@ -461,12 +463,12 @@ class SubsurfaceSolver:
         self._geometry_seconds = 0.0
         return B
 
-    def _evaluate(self, parts, E_leaf, per_leaf=False):
-        """B per input face (or per leaf) from ``E_leaf`` (L, 3) per leaf triangle."""
+    def _evaluate(self, parts, E_node, per_leaf=False):
+        """B per input face (or per leaf) from ``E_node`` (n, 3), the
+        irradiance pulled up to every node (``pull_up``)."""
         n, L = self.tree.n_nodes, self.tree.n_leaves
         # In the coefficients' precision (a mixed product is twice as slow),
         # scaled to at most 1 so that no irradiance overflows or underflows it.
-        E_node = pull_up(self.tree, self.geom, E_leaf)
         peak = float(E_node.max(initial=0.0)) or 1.0
         E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
         # Cluster receivers take all 7 coefficients; leaves the value only.

@@ -232,3 +232,24 @@ def test_links_left_on_a_hidden_object_do_not_keep_the_timer(monkeypatch):
     sync.poll()
     assert state.job is None and state.deferred == 0 and RUNTIME.solves(ob.session_uid) == solves + 1
     assert sync.poll() is None
+
+
+def test_a_solve_at_once_after_a_budgeted_one_leaves_nothing_to_settle(monkeypatch):
+    """A budgeted viewport solve, then a change solved at once (here a
+    light's, as a script would make it: no new geometry): that solve has no
+    budget, recomputes what was deferred, and the timer has nothing left to
+    do."""
+    ob, arm = _rigged(300, monkeypatch)
+    monkeypatch.setattr(sync, "SETTLE_SECONDS", 3600.0)
+    scenes.pose(arm, 0.8)
+    scenes.update()
+    _finish(ob)
+    state = RUNTIME.find(ob.session_uid)
+    assert state.deferred > 0
+    monkeypatch.setattr(RUNTIME, "background", False)
+    solves = RUNTIME.solves(ob.session_uid)
+    bpy.data.lights["Key"].energy *= 1.5
+    scenes.update()
+    assert state.job is None and RUNTIME.solves(ob.session_uid) == solves + 1 and state.deferred == 0
+    monkeypatch.setattr(sync, "SETTLE_SECONDS", 0.0)
+    assert sync.poll() is None

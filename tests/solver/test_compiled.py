@@ -8,7 +8,7 @@ import pytest
 
 import addon.solver.links as lk
 from addon.solver import Material, SubsurfaceSolver, compiled, form_factor
-from addon.solver.evaluate import gather, push_down
+from addon.solver.evaluate import gather, pull_up, push_down
 from addon.solver.hierarchy import node_geometry
 from addon.solver.hierarchy_clusters import build_cluster_tree
 
@@ -169,7 +169,7 @@ def test_concatenate_matches(monkeypatch):
     for run in range(len(lk.RUNS)):
         r = a.recv[a.bounds[run] : a.bounds[run + 1]]
         assert np.all(np.diff(r) >= 0)
-    np.testing.assert_allclose(s._evaluate([a], E), B, rtol=1e-5)
+    np.testing.assert_allclose(s._evaluate([a], pull_up(s.tree, s.geom, E)), B, rtol=1e-5)
 
 
 def test_budget_priority_matches(monkeypatch):
@@ -183,7 +183,7 @@ def test_budget_priority_matches(monkeypatch):
     rng = np.random.default_rng(3)
     stale = [rng.random(p.recv.shape[0]) < 0.3 for p in parts]
     score = [rng.random(p.recv.shape[0]) for p in parts]
-    a, b = both(monkeypatch, s._priority, parts, stale, score, E)
+    a, b = both(monkeypatch, s._priority, parts, stale, score, pull_up(s.tree, s.geom, E))
     for (ia, pa), (ib, pb) in zip(a, b, strict=True):
         np.testing.assert_array_equal(ia, ib)
         np.testing.assert_allclose(pa, pb, rtol=1e-6)

@@ -93,21 +93,27 @@ def test_incremental_recomputes_only_what_moved_and_respects_a_budget():
     assert s.stats["recomputed"] <= 50 + s.stats["new_links"] < s.stats["links"]
 
 
-def test_a_budgeted_update_settles_on_the_unbudgeted_answer():
-    """With a budget, an update leaves stale links for later (counted); the
-    solves after it, with no new geometry, recompute them, those that matter most first,
-    each within the budget, until none are left and the answer is the
-    unbudgeted one; then a solve recomputes nothing."""
+def _budgeted_pair():
+    """Two incremental solvers on a grid whose corner a bump raised: the
+    unbudgeted answer, the budgeted solver (budget 200, not solved yet)
+    and the irradiance."""
     v, f = grid(16, size=60.0)
     m = Material.preset("marble")
     E = np.ones((len(f), 3))
-    w = _bump(v, 3.0)
     free, budgeted = (SubsurfaceSolver(v, f, m, mode="incremental") for _ in range(2))
     for s in (free, budgeted):
         s.face_radiosity(E)
-        s.update_geometry(w)
-    expected = free.face_radiosity(E)
+        s.update_geometry(_bump(v, 3.0))
     budgeted.update_budget = 200
+    return free.face_radiosity(E), budgeted, E
+
+
+def test_a_budgeted_update_settles_on_the_unbudgeted_answer():
+    """With a budget, an update leaves stale links for later (counted); the
+    solves after it, with no new geometry, recompute them, those that
+    matter most first, each within the budget, until none are left and the
+    answer is the unbudgeted one; then a solve recomputes nothing."""
+    expected, budgeted, E = _budgeted_pair()
     B = budgeted.face_radiosity(E)
     deferred = [budgeted.stats["deferred"]]
     errors = [np.max(np.abs(B - expected) / expected)]
@@ -122,6 +128,21 @@ def test_a_budgeted_update_settles_on_the_unbudgeted_answer():
     budgeted.face_radiosity(E)
     assert budgeted.stats["recomputed"] == 0 and budgeted.stats["deferred"] == 0
     assert all(int(p.epoch[~p.dead].max(initial=0)) < budgeted._history.rows for p in budgeted._links)
+
+
+def test_lifting_the_budget_recomputes_what_it_deferred():
+    """A solve without a budget after a budgeted one recomputes the deferred
+    links at once (a render or a script after posing in the viewport), and
+    then nothing is left to settle."""
+    expected, budgeted, E = _budgeted_pair()
+    budgeted.face_radiosity(E)
+    assert budgeted.stats["deferred"] > 0
+    budgeted.update_budget = None
+    B = budgeted.face_radiosity(E)
+    assert budgeted.stats["deferred"] == 0 and budgeted.stats["recomputed"] > 200
+    np.testing.assert_allclose(B, expected, rtol=1e-5)
+    budgeted.face_radiosity(E)
+    assert budgeted.stats["recomputed"] == 0
 
 
 def test_incremental_relinks_only_stale_links_after_a_local_deformation():
