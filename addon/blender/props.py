@@ -15,6 +15,7 @@ from bpy.props import (
 
 from ..solver import PRESETS, Material
 from ..solver.materials import PRESET_ETA
+from ..solver.mesh import bounds
 from ..solver.subsurface import DEFAULT_TOLERANCE
 
 PRESET_ITEMS = [
@@ -234,7 +235,8 @@ def rest_extent(positions, stretch):
     if len(positions) == 0:
         return 0.0
     p = positions.astype(np.float64) @ stretch.T
-    return float(np.max(p.max(axis=0) - p.min(axis=0)))
+    lo, hi = bounds(p)
+    return float(np.max(hi - lo))
 
 
 classes = (WaxworkPreviousMaterial, WaxworkObjectSettings)

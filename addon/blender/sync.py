@@ -33,6 +33,7 @@ import numpy as np
 
 from ..solver import SubsurfaceSolver, warm_up
 from ..solver.irradiance import face_irradiance
+from ..solver.mesh import bounds
 from . import lights as scene_lights
 from . import mesh_io, props
 from .runtime import RUNTIME
@@ -99,7 +100,8 @@ def _same_positions(p, q):
     """Whether float32 positions (V, 3) agree to float32 rounding of the
     mesh's size: deform modifiers at rest (an armature in its rest pose) move
     vertices by a few ulps when the object moves."""
-    extent = float(np.max(p.max(axis=0) - p.min(axis=0))) if len(p) else 0.0
+    lo, hi = bounds(p)
+    extent = float(np.max(hi - lo)) if len(p) else 0.0
     return float(np.max(np.abs(p - q))) <= 8.0 * np.finfo(np.float32).eps * extent
 
 

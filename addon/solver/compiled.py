@@ -17,6 +17,7 @@ threads (``parallel_map``).
 
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -48,18 +49,31 @@ def disable(reason):
 CHUNK = 1 << 15
 
 
+_POOL = None
+_POOL_LOCK = threading.Lock()
+
+
+def _pool():
+    """One thread per core, made on first use and kept: a pool made per call
+    cost 0.2-0.3 ms, more than the work of a light on 60K faces."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="waxwork")
+        return _POOL
+
+
 def parallel_map(func, n, chunk=CHUNK):
     """``func(start, stop)`` over [0, n) in chunks, on all cores (numpy's
-    ufuncs and these kernels release the GIL)."""
+    ufuncs and these kernels release the GIL). ``func`` must not call
+    ``parallel_map`` itself (the pool's threads would wait on each other)."""
     bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
-    workers = min(os.cpu_count() or 1, len(bounds))
-    if workers <= 1:
+    if len(bounds) <= 1 or (os.cpu_count() or 1) <= 1:
         for b in bounds:
             func(*b)
         return
-    with ThreadPoolExecutor(workers) as pool:
-        for _ in pool.map(lambda b: func(*b), bounds):
-            pass
+    for _ in _pool().map(lambda b: func(*b), bounds):
+        pass
 
 
 def _jit(fn):
@@ -957,3 +971,55 @@ def rasterize_depth(x, y, q, corners, res, perspective, buf):
             if depth < buf[k]:
                 buf[k] = depth
     return buf
+
+
+# fmt: off
+@_jit
+def shadow_visibility(points, normals, R, perspective, tan_half, origin, texel, near, depth, res, normal_offset,
+                      depth_bias, pcf, max_slope, out, first, last):
+# fmt: on
+    """``irradiance._lookup`` of points [first, last) and the projection
+    before it: ``R`` (3, 3) rows (right, up, forward) of the map's frame;
+    perspective maps take ``points`` relative to the light, ``tan_half`` and
+    ``near``; orthographic ones ``origin`` (2,) and ``texel``. ``depth``
+    (res * res,) float32; ``out`` (m,) the lit fraction of the PCF taps."""
+    taps = (2 * pcf + 1) ** 2
+    for i in range(first, last):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+        rx, ry, rz = (R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz, R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz,
+                      R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz)  # fmt: skip
+        mx, my, mz = (R[0, 0] * nx + R[0, 1] * ny + R[0, 2] * nz, R[1, 0] * nx + R[1, 1] * ny + R[1, 2] * nz,
+                      R[2, 0] * nx + R[2, 1] * ny + R[2, 2] * nz)  # fmt: skip
+        if perspective:
+            d = math.sqrt(px * px + py * py + pz * pz)
+            t = 2.0 * tan_half * d / res
+            vx, vy, vz = rx + normal_offset * t * mx, ry + normal_offset * t * my, rz + normal_offset * t * mz
+            z = max(vz, near)
+            u = 0.5 * res * (vx / (tan_half * z) + 1.0)
+            v = 0.5 * res * (vy / (tan_half * z) + 1.0)
+            cos_theta = -(px * nx + py * ny + pz * nz) / max(d, 1e-300)
+        else:
+            t = texel
+            vx, vy, z = rx + normal_offset * t * mx, ry + normal_offset * t * my, rz + normal_offset * t * mz
+            u, v = (vx - origin[0]) / t, (vy - origin[1]) / t
+            cos_theta = -mz
+        c = min(max(cos_theta, 1e-6), 1.0)
+        threshold = z - t * (depth_bias + (pcf + 1.0) * min(math.sqrt(1.0 - c * c) / c, max_slope))
+        # Off-map (or not finite) coordinates clamp to the edge, as np.clip does.
+        if not u > -1e9:
+            u = -1e9
+        if not u < 1e9:
+            u = 1e9
+        if not v > -1e9:
+            v = -1e9
+        if not v < 1e9:
+            v = 1e9
+        i0, j0 = math.floor(u), math.floor(v)
+        lit = 0
+        for dj in range(-pcf, pcf + 1):
+            row = min(max(j0 + dj, 0), res - 1) * res
+            for di in range(-pcf, pcf + 1):
+                if depth[row + min(max(i0 + di, 0), res - 1)] >= threshold:
+                    lit += 1
+        out[i] = lit / taps

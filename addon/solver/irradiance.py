@@ -19,7 +19,7 @@ import numpy as np
 
 from . import compiled
 from .fresnel import F_t
-from .mesh import DEGENERATE_AREA
+from .mesh import DEGENERATE_AREA, bounds
 
 LIGHT_KINDS = ("POINT", "SPOT", "SUN", "AREA")
 
@@ -142,6 +142,11 @@ def point_irradiance(points, normals, light, eta=None):
     The spot cone attenuates by ``smoothstep((cos - cos_half) / ((1 - cos_half) blend))``
     of the direction from the light's centre (``kernel/light/spot.h``).
     """
+    return _point_scale(points, normals, light, eta)[:, None] * light.color
+
+
+def _point_scale(points, normals, light, eta):
+    """``point_irradiance`` per unit colour (m,)."""
     if compiled.ENABLED:
         points, normals = np.ascontiguousarray(points), np.ascontiguousarray(normals)
         scale = np.empty(len(points))
@@ -151,7 +156,7 @@ def point_irradiance(points, normals, light, eta=None):
         compiled.parallel_map(
             lambda lo, hi: compiled.point_scale(points, normals, *args, width, eta or 0.0, scale, lo, hi), len(points)
         )
-        return scale[:, None] * light.color
+        return scale
     # By coordinate rows: fast when the caller passes transposed (3, m)
     # arrays, as face_irradiance does.
     x, y, z = (light.position[k] - points[:, k] for k in range(3))
@@ -169,17 +174,19 @@ def point_irradiance(points, normals, light, eta=None):
             scale *= _smoothstep((cos_axis - light.cos_half_angle) / width)
         else:
             scale *= cos_axis > light.cos_half_angle
-    scale *= _fresnel(eta, cos_theta)
-    return scale[:, None] * light.color
+    return scale * _fresnel(eta, cos_theta)
 
 
 def sun_irradiance(normals, light, eta=None):
     """E (m, 3) from a SUN ``light`` (a delta direction; ``angle`` is ignored:
     a disk entirely above the horizon gives the same E)."""
-    a = light.direction
-    cos_theta = -(normals[:, 0] * a[0] + normals[:, 1] * a[1] + normals[:, 2] * a[2])
-    scale = np.maximum(cos_theta, 0.0) * _fresnel(eta, cos_theta)
-    return scale[:, None] * light.color
+    return _sun_scale(normals, light, eta)[:, None] * light.color
+
+
+def _sun_scale(normals, light, eta):
+    """``sun_irradiance`` per unit colour (m,)."""
+    cos_theta = -(normals @ light.direction)
+    return np.maximum(cos_theta, 0.0) * _fresnel(eta, cos_theta)
 
 
 def _clip_above(corners, points, normals):
@@ -212,8 +219,13 @@ def polygon_irradiance(points, normals, light, eta=None):
     ``E = -N . Phi`` for the ordering used here. The Fresnel factor is taken
     along Phi (exact for small lights).
     """
+    return _polygon_scale(points, normals, light, eta)[:, None] * light.color
+
+
+def _polygon_scale(points, normals, light, eta):
+    """``polygon_irradiance`` per unit radiance (m,)."""
     front = np.einsum("mc,c->m", points - light.position, light.direction) > 0
-    E = np.zeros((len(points), 3))
+    E = np.zeros(len(points))
     if not front.any():
         return E
     p, n = points[front], normals[front]
@@ -235,7 +247,7 @@ def polygon_irradiance(points, normals, light, eta=None):
     phi = 0.5 * np.einsum("mk,mkc->mc", angle, gamma)
     form = np.abs(np.einsum("mc,mc->m", phi, n)) * valid.any(axis=1)
     cos_eff = np.abs(np.einsum("mc,mc->m", phi, n)) / np.maximum(np.linalg.norm(phi, axis=1), 1e-300)
-    E[front] = (form * _fresnel(eta, cos_eff))[:, None] * light.color
+    E[front] = form * _fresnel(eta, cos_eff)
     return E
 
 
@@ -263,8 +275,12 @@ def hemispherical_transmittance(eta):
 def ambient_irradiance(normals, radiance, eta=None):
     """E (m, 3) from a uniform environment of ``radiance`` (3,) over the whole
     hemisphere (unoccluded): ``pi L`` times the hemispherical transmittance."""
-    scale = np.pi * hemispherical_transmittance(eta)
-    return np.broadcast_to(scale * np.asarray(radiance, dtype=np.float64), (len(normals), 3)).copy()
+    return np.broadcast_to(_ambient(radiance, eta), (len(normals), 3)).copy()
+
+
+def _ambient(radiance, eta):
+    """``ambient_irradiance`` at any normal (3,)."""
+    return np.pi * hemispherical_transmittance(eta) * np.asarray(radiance, dtype=np.float64)
 
 
 def sh9_basis(directions):
@@ -446,6 +462,18 @@ def _lookup(depth_map, uv, z, slack):
     return lit / taps
 
 
+def _compiled_visibility(points, normals, R, depth_map, perspective, tan_half=0.0, origin=(0.0, 0.0), texel=0.0,
+                         near=0.0):  # fmt: skip
+    """The lookups of ``visibility_directional`` and ``_perspective_visibility``
+    in one kernel (``compiled.shadow_visibility``)."""
+    points, normals = np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(normals, dtype=np.float64)
+    res = depth_map.shape[0]
+    depth, origin, out = depth_map.ravel(), np.asarray(origin, dtype=np.float64), np.empty(len(points))
+    args = (R, perspective, tan_half, origin, texel, near, depth, res, NORMAL_OFFSET, DEPTH_BIAS, PCF_RADIUS, MAX_SLOPE)
+    compiled.parallel_map(lambda lo, hi: compiled.shadow_visibility(points, normals, *args, out, lo, hi), len(points))
+    return out
+
+
 def _frame(forward):
     """Rows (right, up, forward) of a rotation whose third axis is ``forward``."""
     f = forward / np.linalg.norm(forward)
@@ -461,13 +489,15 @@ def visibility_directional(points, normals, vertices, faces, direction, resoluti
     ``vertices[faces]`` covering their bounding box."""
     R = _frame(np.asarray(direction, dtype=np.float64))
     view = vertices @ R.T
-    lo, hi = view[:, :2].min(axis=0), view[:, :2].max(axis=0)
+    lo, hi = bounds(view[:, :2])
     extent = max(float(np.max(hi - lo)), 1e-12) * (1.0 + 2.0 / resolution)
     texel = extent / resolution
     origin = 0.5 * (lo + hi) - 0.5 * extent
     columns = np.ascontiguousarray(view.T)
     x, y = (columns[0] - origin[0]) / texel, (columns[1] - origin[1]) / texel
     depth_map = _rasterize_depth(x, y, columns[2], np.ascontiguousarray(faces.T), resolution, perspective=False)
+    if compiled.ENABLED:
+        return _compiled_visibility(points, normals, R, depth_map, False, origin=origin, texel=texel)
     pv = (points + NORMAL_OFFSET * texel * normals) @ R.T
     uv = (pv[:, :2] - origin) / texel
     cos_theta = -normals @ R[2]
@@ -488,6 +518,8 @@ def _perspective_visibility(points, normals, rel_vertices, faces, R, tan_half, r
     depth_map = _rasterize_depth(
         x * scale + 0.5 * resolution, y * scale + 0.5 * resolution, 1.0 / np.maximum(z, near), corners, resolution, True
     )
+    if compiled.ENABLED:
+        return _compiled_visibility(points, normals, R, depth_map, True, tan_half=tan_half, near=near)
     rel = points @ R.T
     d = np.linalg.norm(rel, axis=1)
     texel = 2.0 * tan_half * d / resolution  # world width of a texel at the point
@@ -509,7 +541,7 @@ def visibility_point(points, normals, vertices, faces, position, resolution=DEFA
     cube (one map per face with receivers)."""
     position = np.asarray(position, dtype=np.float64)
     rel_v = vertices - position
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    lo, hi = bounds(vertices)
     centre = 0.5 * (lo + hi) - position
     radius = 0.5 * float(np.linalg.norm(hi - lo))
     dist = float(np.linalg.norm(centre))
@@ -589,27 +621,30 @@ def face_irradiance(vertices, faces, lights, environment=None, eta=None, shadow_
     centroid, normal, live = _face_frames(vertices, faces)
     every = bool(live.all())
     p, n = (centroid, normal) if every else (centroid[live], normal[live])
-    E_live = np.zeros((len(p), 3))
-    for light in lights:
+    # Each light's E per unit colour, then all colours at once: (F, 3) passes
+    # per light cost more than the lights' own arithmetic.
+    scales = np.empty((len(lights), len(p)))
+    for scale, light in zip(scales, lights, strict=True):
         if light.kind == "SUN":
-            e = sun_irradiance(n, light, eta)
+            scale[:] = _sun_scale(n, light, eta)
         elif light.kind == "AREA":
-            e = polygon_irradiance(p, n, light, eta)
+            scale[:] = _polygon_scale(p, n, light, eta)
         else:
-            e = point_irradiance(p, n, light, eta)
+            scale[:] = _point_scale(p, n, light, eta)
         if light.use_shadow and shadow_resolution > 0:
-            lit = np.flatnonzero(np.any(e > 0, axis=1))
+            lit = np.flatnonzero(scale > 0)
             if lit.size:
                 if light.kind == "SUN":
                     v = visibility_directional(p[lit], n[lit], vertices, faces, light.direction, shadow_resolution)
                 else:
                     v = visibility_point(p[lit], n[lit], vertices, faces, light.position, shadow_resolution)
-                e[lit] *= v[:, None]
-        E_live += e
+                scale[lit] *= v
+    colors = np.array([light.color for light in lights]).reshape(-1, 3)
+    E_live = scales.T @ colors
     if environment is not None:
         env = np.asarray(environment, dtype=np.float64)
         if env.shape == (3,):
-            E_live += ambient_irradiance(n, env, eta)
+            E_live += _ambient(env, eta)
         elif env.shape == (9, 3):
             E_live += sh9_irradiance(n, env, eta)
         else:

@@ -21,7 +21,7 @@ from .hierarchy import node_geometry
 from .hierarchy_clusters import build_cluster_tree
 from .hierarchy_subdivision import build_subdivision_tree, levels_for
 from .materials import Material
-from .mesh import check_mesh, face_geometry, neighbour_average, vertex_average
+from .mesh import bounds, check_mesh, face_geometry, neighbour_average, vertex_average
 from .reference import _check_irradiance
 
 DEFAULT_TOLERANCE = 0.1
@@ -319,7 +319,7 @@ class SubsurfaceSolver:
         channels; from the last solve's B and this solve's irradiance
         ``E_node`` (n, 3) at the nodes): what a budget recomputes first."""
         B_node = pull_up(self.tree, self.geom, self._B_leaf[self._slot])
-        B_node += 1e-3 * B_node.max(axis=0) + 1e-30
+        B_node += 1e-3 * bounds(B_node)[1] + 1e-30
         out = []
         for p, m, sc in zip(parts, stale, score, strict=True):
             idx = np.flatnonzero(m)
@@ -535,12 +535,14 @@ def warm_up():
     it (seconds, once per installation: numba caches the machine code). Once
     per process; callers in other threads wait for the first. If a kernel
     fails here (numba cannot compile or run it on this machine), the solver
-    uses its numpy code from then on (``compiled.FAILURE`` says why)."""
+    uses its numpy code from then on (``compiled.FAILURE`` says why). The
+    lights' kernels (``irradiance``) compile here too."""
     global _warmed
     with _WARM:
         if _warmed or not compiled.ENABLED:
             return
         from .io_mesh import sphere
+        from .irradiance import Light, face_irradiance
 
         v, f = sphere(3, 50.0)
         E = np.ones((f.shape[0], 3))
@@ -553,6 +555,8 @@ def warm_up():
                 for w in (cap, v * np.array([1.0, 1.0, 1.2])):
                     s.update_geometry(w)
                     s.face_radiosity(E)
+            lights = [Light("POINT", np.ones(3), position=np.array([200.0, 0.0, 0.0])), Light("SUN", np.ones(3))]
+            face_irradiance(v, f, lights, None, 1.3)
         except Exception as exc:
             compiled.disable(f"{type(exc).__name__}: {exc}")
         _warmed = True

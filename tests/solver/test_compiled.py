@@ -278,7 +278,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     from pathlib import Path
 
     used = ["link_badness", "refine_round", "arrange", "far_coefficients", "form_factor", "gather",
-            "push_down", "staleness"]  # fmt: skip
+            "push_down", "staleness", "face_frames", "point_scale", "rasterize_depth", "shadow_visibility"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
@@ -337,3 +337,24 @@ def test_face_irradiance_matches(monkeypatch):
         a, b = both(monkeypatch, face_irradiance, v, f, lights, None, eta, 0)
         assert (a[0] == 0).all() and (a[3] == 0).all() and (a == 0).any(axis=1).sum() > 10 and a.max() > 0
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15 * b.max())
+
+
+@pytest.mark.parametrize("kind", ["SUN", "POINT", "POINT_INSIDE"])
+def test_shadow_lookups_match(monkeypatch, kind):
+    """Three balls in a row, lit along the row, so that each shadows the next:
+    orthographic (sun), one perspective map (a point light outside) and the
+    cube (a point light between two balls). Visibility is a count of PCF
+    taps: a tap whose depth ties its threshold may round either way."""
+    from addon.solver.irradiance import Light, face_irradiance
+
+    b0, f0 = ball(3)
+    v = np.concatenate([b0 + [120.0 * k, 0.0, 0.0] for k in range(3)])
+    f = np.concatenate([f0 + k * len(b0) for k in range(3)])
+    position = {"POINT": [600.0, 10.0, 5.0], "POINT_INSIDE": [190.0, 10.0, 5.0]}.get(kind, [0.0, 0.0, 0.0])
+    light = Light(kind[:5], np.ones(3), position=np.array(position), direction=np.array([-1.0, -0.1, 0.05]))
+    a, b = both(monkeypatch, face_irradiance, v, f, [light], None, 1.3, 64)
+    unshadowed = face_irradiance(v, f, [light], None, 1.3, 0)
+    assert (b < 0.5 * unshadowed).all(axis=1).mean() > 0.05
+    same = np.isclose(a, b, rtol=1e-12, atol=1e-15).all(axis=1)
+    assert same.mean() > 0.99, same.mean()
+    np.testing.assert_allclose(a, b, atol=unshadowed.max() / 9 + 1e-15)
