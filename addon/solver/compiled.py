@@ -742,14 +742,13 @@ def _invariants(x, y, inv, at):
 
 # fmt: off
 @_jit
-def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, one_from, near_from, now, then,
-              corners, hist_corners, z_r, z_v, sigma, limit, out):
+def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, near_from, now, then, corners,
+              hist_corners, z_r, z_v, sigma, limit, out):
 # fmt: on
     """``links.link_staleness``: ``links.staleness`` of each link, and for
-    links with one coefficient (at positions ``position[i]`` in their
-    ``Links``, or ``first + i`` if ``position`` is empty, from ``one_from``
-    on; near links from ``near_from``)
-    that it finds stale, ``links.relative_staleness`` instead. ``reach``
+    links that it finds stale, ``links.relative_staleness`` instead (near
+    links: those at positions ``position[i]`` in their ``Links``, or
+    ``first + i`` if ``position`` is empty, from ``near_from`` on). ``reach``
     (n,): each node's largest motion over the history's rows times the
     kernel's largest log-derivative; ``now`` (7, n), ``then`` (7, rows n):
     node components (``links.components``); ``corners`` (9, L),
@@ -771,8 +770,8 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, one
                 d = math.sqrt((centroid[a, 0] - centroid[b, 0]) ** 2 + (centroid[a, 1] - centroid[b, 1]) ** 2
                               + (centroid[a, 2] - centroid[b, 2]) ** 2)
                 score = (3.0 / max(d, radius[a] + radius[b] + z_r) + sigma) * m
-            at = position[i] if position.shape[0] else first + i
-            if score > limit and at >= one_from:
+            if score > limit:
+                at = position[i] if position.shape[0] else first + i
                 for j in range(7):
                     c_now[j], c_then[j] = now[j, a], then[j, row * n + a]
                     o_now[j], o_then[j] = now[j, b], then[j, row * n + b]
@@ -1023,3 +1022,68 @@ def shadow_visibility(points, normals, R, perspective, tan_half, origin, texel, 
                 if depth[row + min(max(i0 + di, 0), res - 1)] >= threshold:
                     lit += 1
         out[i] = lit / taps
+
+
+@_jit
+def _pair_frame(src, i, j, pick, F):
+    """Into ``F`` (3, 3), rows (a, b, a x b): a along node i's normal, b
+    from the offset to node j's centroid (``pick`` 0) or node j's normal (1)
+    less its part along a; ``src`` (7, m) node components. Returns the sine
+    between a and that vector (0 where it is not defined)."""
+    ax, ay, az = src[3, i], src[4, i], src[5, i]
+    na = math.sqrt(ax * ax + ay * ay + az * az)
+    if pick == 0:
+        vx, vy, vz = src[0, j] - src[0, i], src[1, j] - src[1, i], src[2, j] - src[2, i]
+    else:
+        vx, vy, vz = src[3, j], src[4, j], src[5, j]
+    nv = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if not (na > 0.0 and nv > 0.0):
+        return 0.0
+    ax, ay, az = ax / na, ay / na, az / na
+    t = vx * ax + vy * ay + vz * az
+    bx, by, bz = vx - t * ax, vy - t * ay, vz - t * az
+    nb = math.sqrt(bx * bx + by * by + bz * bz)
+    if not nb > 0.0:
+        return 0.0
+    bx, by, bz = bx / nb, by / nb, bz / nb
+    F[0, 0], F[0, 1], F[0, 2] = ax, ay, az
+    F[1, 0], F[1, 1], F[1, 2] = bx, by, bz
+    F[2, 0], F[2, 1], F[2, 2] = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    return nb / nv
+
+
+# fmt: off
+@_jit
+def turn_gradients(r, e, dead, moved, now, then, min_sine, coef, bad, first, last):
+# fmt: on
+    """``links.turn_gradients`` for cluster-receiver links [first, last):
+    the position and normal gradients in ``coef`` (7, 3, k) of live links
+    with a ``moved`` end turn by the rotation from their pair frame
+    (``_pair_frame``) in ``then`` (7, n) to that in ``now`` (7, n);
+    ``bad[i]`` where the frame is not defined well enough (sine below
+    ``min_sine``) to turn them."""
+    F0 = np.empty((3, 3))
+    F1 = np.empty((3, 3))
+    Q = np.empty((3, 3))
+    g = np.empty(3)
+    for i in range(first, last):
+        bad[i] = False
+        a, b = r[i], e[i]
+        if dead[i] or not (moved[a] or moved[b]):
+            continue
+        pick = 0 if _pair_frame(then, a, b, 0, F0) >= min_sine else 1
+        if pick == 1 and _pair_frame(then, a, b, 1, F0) < min_sine:
+            bad[i] = True
+            continue
+        if _pair_frame(now, a, b, pick, F1) < min_sine:
+            bad[i] = True
+            continue
+        for p in range(3):
+            for q in range(3):
+                Q[p, q] = F1[0, p] * F0[0, q] + F1[1, p] * F0[1, q] + F1[2, p] * F0[2, q]
+        for ch in range(3):
+            for block in (1, 4):
+                for q in range(3):
+                    g[q] = coef[block + q, ch, i]
+                for p in range(3):
+                    coef[block + p, ch, i] = Q[p, 0] * g[0] + Q[p, 1] * g[1] + Q[p, 2] * g[2]

@@ -6,7 +6,7 @@ node covers the contiguous range ``[leaf_lo, leaf_hi)`` of leaves, so sums over
 a node's leaves are differences of prefix sums.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -169,6 +169,17 @@ class NodeGeometry:
     flatness: np.ndarray
     radius: np.ndarray
     second_moment: np.ndarray
+    _components: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def components(self, dtype=np.float64):
+        """Centroid, normal and radius as (7, n) rows of ``dtype``, one
+        component per row: what the incremental bookkeeping reads of each
+        node, several times an update (made once per geometry and type)."""
+        key = np.dtype(dtype).str
+        if key not in self._components:
+            rows = np.concatenate([self.centroid.T, self.normal.T, self.radius[None]])
+            self._components[key] = rows.astype(dtype, copy=False)
+        return self._components[key]
 
 
 def node_geometry(tree, triangles):

@@ -742,22 +742,24 @@ class History:
         )
 
 
-def components(geom):
-    """Node centroid, normal and radius as (7, n): one component per row."""
-    return np.concatenate([geom.centroid.T, geom.normal.T, geom.radius[None]])
+def components(geom, dtype=np.float64):
+    """Node centroid, normal and radius as (7, n): one component per row
+    (``NodeGeometry.components``)."""
+    return geom.components(dtype)
 
 
 def link_staleness(geom, corners, history, motion, r, e, epoch, position, bounds, material, limit):
     """Staleness (k,) of links (r, e, epoch (k,) each) of a ``Links`` with
     run ``bounds``, at ``position`` (k,) in it (None: all of it, in order):
-    from each end's motion (``staleness``), and for links with one
-    coefficient that this finds stale, from the ends' motion relative to
-    each other (``relative_staleness``). ``corners`` (9, L) float32: the leaf
+    from each end's motion (``staleness``), and for links that this finds
+    stale, from the ends' motion relative to each other
+    (``relative_staleness``; cluster receivers' gradients then follow the
+    pair's turn, ``turn_gradients``). ``corners`` (9, L) float32: the leaf
     triangles now (a row of ``History.corners``)."""
     if compiled.ENABLED:
         z_r, z_v, sigma = float(material.z_r.min()), float(material.z_v.max()), float(material.sigma_tr.max())
         reach = (3.0 / z_r + sigma) * motion.max(axis=0)
-        now = components(geom).astype(np.float32)
+        now = components(geom, np.float32)
         then, hist_corners = history.data.reshape(7, -1), history.corners.reshape(9, -1)
         given = np.zeros(0, np.int64) if position is None else position
         score = np.empty(r.shape[0])
@@ -765,7 +767,7 @@ def link_staleness(geom, corners, history, motion, r, e, epoch, position, bounds
         def part(lo, hi):
             compiled.staleness(
                 reach, motion, geom.radius, geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
-                given[lo:hi] if given.size else given, lo, int(bounds[2]), int(bounds[4]), now, then, corners,
+                given[lo:hi] if given.size else given, lo, int(bounds[4]), now, then, corners,
                 hist_corners, z_r, z_v, sigma, float(limit), score[lo:hi],
             )  # fmt: skip
 
@@ -774,8 +776,6 @@ def link_staleness(geom, corners, history, motion, r, e, epoch, position, bounds
     score = staleness(geom, motion, r, e, epoch, material, limit)
     k = np.flatnonzero(score > limit)
     at = k if position is None else position[k]
-    one = at >= bounds[2]
-    k, at = k[one], at[one]
     if k.size:
         args = (corners, history, r[k], e[k], epoch[k], material, at >= bounds[4])
         score[k] = relative_staleness(geom, *args)
@@ -810,10 +810,10 @@ def staleness(geom, motion, r, e, epoch, material, limit):
 
 
 def relative_staleness(geom, corners, history, r, e, epoch, material, near):
-    """Like ``staleness``, for links with one coefficient (leaf receivers,
-    which take no gradients), but from how the two ends moved relative to
-    each other, since a rigid motion of both leaves such a coefficient as it
-    was. The relative motion, mm, is the change since the link's epoch of the
+    """Like ``staleness``, but from how the two ends moved relative to each
+    other, since a rigid motion of both leaves a link's value as it was (and
+    turns a cluster receiver's gradients with it: ``turn_gradients``). The
+    relative motion, mm, is the change since the link's epoch of the
     ends' distance and radii, and of the poles relative to the other end
     (the normals against the centroid offset and against each other). For
     ``near`` links (k,) bool, whose leaf emitter is integrated over its
@@ -823,7 +823,7 @@ def relative_staleness(geom, corners, history, r, e, epoch, material, near):
     leaf triangles now, as a row of ``History.corners``."""
     n = history.data.shape[2]
     row = epoch.astype(np.int64) * n
-    now, then = components(geom).astype(np.float32), history.data.reshape(7, -1)
+    now, then = components(geom, np.float32), history.data.reshape(7, -1)
     ends = []
     for x in (r, e):
         at = row + x
@@ -842,6 +842,73 @@ def relative_staleness(geom, corners, history, r, e, epoch, material, near):
         receiver = [[c[k] for c in end] for end in ends[0]]
         m[k] += _corner_change(corners, history, e[k], epoch[k].astype(np.int64), receiver)
     return (3.0 / scale + np.float32(material.sigma_tr.max())) * m
+
+
+# Below this sine between a receiver's normal and the vector that fixes its
+# pair frame's second axis, the frame turns too erratically to carry
+# gradients: such a link is recomputed instead.
+MIN_FRAME_SINE = 0.1
+
+
+def turn_gradients(links, geom, history, row, moved):
+    """Turn the position and normal gradients of ``links``' cluster-receiver
+    links (runs 0 and 1) that have an end ``moved`` (n,) bool since history
+    row ``row`` (the last solve's geometry), in place, by the rotation that
+    takes each link's pair frame then to its pair frame now. The frame's
+    first axis is the receiver's normal, its second the offset to the
+    emitter (or, where that is nearly along the normal, the emitter's
+    normal), less their part along the first. A rigid motion of both ends
+    turns their frames, the gradients and the receiver's children alike, so
+    the push-down gives what recomputed coefficients would; links whose
+    ends moved relative to each other are recomputed anyway
+    (``relative_staleness``).
+
+    Returns (kc,) bool: the links whose frame is too ill-defined to turn
+    them (``MIN_FRAME_SINE``); they are to be recomputed.
+    """
+    kc = int(links.bounds[2])
+    now, then = components(geom), history.data[:, row]
+    bad = np.zeros(kc, dtype=bool)
+    if kc == 0:
+        return bad
+    r, e, dead, coef = links.recv[:kc], links.emit[:kc], links.dead[:kc], links.cluster_coef
+    if compiled.ENABLED:
+        then = np.ascontiguousarray(then)
+
+        def part(lo, hi):
+            compiled.turn_gradients(r, e, dead, moved, now, then, MIN_FRAME_SINE, coef, bad, lo, hi)
+
+        compiled.parallel_map(part, kc, 1 << 18)
+        return bad
+    k = np.flatnonzero(~dead & (moved[r] | moved[e]))
+    pick = _pair_frames(then, r[k], e[k], np.zeros(k.size, dtype=bool))[1] < MIN_FRAME_SINE
+    F0, s0 = _pair_frames(then, r[k], e[k], pick)
+    F1, s1 = _pair_frames(now, r[k], e[k], pick)
+    ok = (s0 >= MIN_FRAME_SINE) & (s1 >= MIN_FRAME_SINE)
+    bad[k[~ok]] = True
+    k, Q = k[ok], np.einsum("kip,kiq->kpq", F1[ok], F0[ok])
+    for block in (slice(1, 4), slice(4, 7)):
+        g = coef[block][:, :, k].astype(np.float64)  # (3, 3 channels, k)
+        coef[block, :, k] = np.einsum("kpq,qck->pck", Q, g)
+    return bad
+
+
+def _pair_frames(src, r, e, pick):
+    """Frames (k, 3, 3) of ``turn_gradients`` (rows: receiver normal, second
+    axis, their cross product) from node components ``src`` (7, n), the
+    second axis from the emitter's normal where ``pick`` (k,), and the sines
+    (k,) between the normal and the vector the second axis came from."""
+    a = src[3:6, r].T.astype(np.float64)
+    v = np.where(pick[:, None], src[3:6, e].T, (src[0:3, e] - src[0:3, r]).T).astype(np.float64)
+    na, nv = np.linalg.norm(a, axis=1), np.linalg.norm(v, axis=1)
+    good = (na > 0) & (nv > 0)
+    a = a / np.where(good, na, 1.0)[:, None]
+    b = v - np.einsum("kc,kc->k", v, a)[:, None] * a
+    nb = np.linalg.norm(b, axis=1)
+    good &= nb > 0
+    b = b / np.where(good, nb, 1.0)[:, None]
+    sine = np.where(good, nb / np.where(good, nv, 1.0), 0.0)
+    return np.stack([a, b, np.cross(a, b)], axis=1), sine
 
 
 def _dot(a, b):

@@ -211,12 +211,12 @@ class SubsurfaceSolver:
             else:
                 store = links.leaf_coef[None]
                 at = slice(lo - kc, hi - kc) if whole else idx - kc
-            # Whole runs are written in place; subsets through a copy.
-            out = store[:, :, at] if whole else None
+            # Whole runs are written in place; subsets through a copy of the
+            # store's type (so the kernels see the types warm_up compiled).
+            out = store[:, :, at] if whole else np.empty((store.shape[0], 3, r.size), dtype=store.dtype)
             if run == 4:
                 tol, point = self.oracle.form_factor_tolerance, self.near_field == "point"
-                into = None if out is None else out[0]
-                args = (self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, into, point)
+                args = (self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, out[0], point)
                 out = lk.near_coefficients(*args)[None]
             else:
                 out = lk.far_coefficients(
@@ -286,6 +286,12 @@ class SubsurfaceSolver:
                 return self._link()
         score = [self._staleness(p, motion, limit) for p in parts]
         stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
+        if self._moved:
+            # Kept links to cluster receivers turn their gradients with their ends.
+            row = history.rows - 1
+            moved = np.any(lk.components(self.geom, np.float32) != history.data[:, row], axis=0)
+            for p, m in zip(parts, stale, strict=True):
+                m[: p.bounds[2]] |= lk.turn_gradients(p, self.geom, history, row, moved)
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
         if self.update_budget is None and n_stale > 0.5 * n_live:
             return self._link()

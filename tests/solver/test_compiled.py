@@ -278,7 +278,8 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     from pathlib import Path
 
     used = ["link_badness", "refine_round", "arrange", "far_coefficients", "form_factor", "gather",
-            "push_down", "staleness", "face_frames", "point_scale", "rasterize_depth", "shadow_visibility"]  # fmt: skip
+            "push_down", "staleness", "turn_gradients", "face_frames", "point_scale", "rasterize_depth",
+            "shadow_visibility"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
@@ -358,3 +359,31 @@ def test_shadow_lookups_match(monkeypatch, kind):
     same = np.isclose(a, b, rtol=1e-12, atol=1e-15).all(axis=1)
     assert same.mean() > 0.99, same.mean()
     np.testing.assert_allclose(a, b, atol=unshadowed.max() / 9 + 1e-15)
+
+
+def test_turned_gradients_match(monkeypatch):
+    """``links.turn_gradients`` on the links of two balls, one of which then
+    turns and shifts: the same gradients turned, the same links refused."""
+    import dataclasses
+
+    v, f = ball(3, radius=10.0)
+    v = np.concatenate([v, v + [24.0, 0.0, 0.0]])
+    f = np.concatenate([f, f + len(v) // 2])
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    s.face_radiosity(sun(v, f))
+    a = 0.6
+    R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    w = v.copy()
+    w[len(v) // 2 :] = (v[len(v) // 2 :] - [24.0, 0.0, 0.0]) @ R.T + [27.0, 1.0, -2.0]
+    s.update_geometry(w)
+    links, history = s._links[0], s._history
+    moved = np.any(lk.components(s.geom, np.float32) != history.data[:, 0], axis=0)
+
+    def turned():
+        copy = dataclasses.replace(links, cluster_coef=links.cluster_coef.copy())
+        return copy.cluster_coef, lk.turn_gradients(copy, s.geom, history, 0, moved)
+
+    (coef_a, bad_a), (coef_b, bad_b) = both(monkeypatch, turned)
+    assert np.array_equal(bad_a, bad_b)
+    assert not np.allclose(coef_a, links.cluster_coef)
+    np.testing.assert_allclose(coef_a, coef_b, rtol=1e-5, atol=1e-6 * np.abs(coef_b).max())

@@ -6,7 +6,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from addon.solver import PRESETS, Material, SubsurfaceSolver
+from addon.solver import PRESETS, Material, SubsurfaceSolver, warm_up
 
 from .meshes import ball, grid, sun
 
@@ -94,7 +94,8 @@ def test_every_preset_at_every_scale(name):
 def test_a_thousand_incremental_updates_do_not_drift_or_grow():
     """Along a slow wobble, incremental B stays within the tolerance's tenth of
     on-the-fly B on the same tree; the error does not grow over the run and
-    neither does memory."""
+    neither does memory (kernels compiled first: numba's compiler allocates)."""
+    warm_up()
     v, f = ball(2)
     m = Material.preset("skin2")
     E = sun(v, f)

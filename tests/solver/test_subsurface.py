@@ -225,6 +225,55 @@ def test_incremental_keeps_links_within_a_part_that_moves_rigidly():
     assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
 
 
+def _two_balls_one_turned(turn):
+    """Two balls, the second turned by ``turn`` radians about z and shifted:
+    vertices before and after, faces, and which vertices moved."""
+    v, f = ball(3, radius=10.0)
+    v = np.concatenate([v, v + [24.0, 0.0, 0.0]])
+    f = np.concatenate([f, f + len(v) // 2])
+    second = np.arange(len(v)) >= len(v) // 2
+    c = np.array([24.0, 0.0, 0.0])
+    R = np.array([[np.cos(turn), -np.sin(turn), 0.0], [np.sin(turn), np.cos(turn), 0.0], [0.0, 0.0, 1.0]])
+    w = v.copy()
+    w[second] = (v[second] - c) @ R.T + c + [3.0, 1.0, -2.0]
+    return v, w, f, second
+
+
+def test_links_to_clusters_inside_a_rigid_part_turn_with_it(monkeypatch):
+    """The links to cluster receivers inside a part that turns as a whole
+    keep their values and turn their gradients with it
+    (``links.turn_gradients``): B is then what the same links give with every
+    coefficient recomputed, to float32 rounding. Without the turn, the same
+    links are 100 times further off."""
+    import addon.solver.links as lk
+
+    v, w, f, second = _two_balls_one_turned(0.6)
+    E = np.ones((len(f), 3))
+
+    def solve():
+        s = SubsurfaceSolver(v, f, Material.preset("marble"), mode="incremental")
+        s.face_radiosity(E)
+        s.update_geometry(w)
+        B = s.face_radiosity(E)
+        for p in s._links:
+            s._coefficients(p, ~p.dead)
+        return s, B, s.face_radiosity(E)
+
+    s, B, B_fresh = solve()
+    count = np.concatenate([[0], np.cumsum(second[f[s.tree.order]].all(axis=1))])
+    inside = count[s.tree.leaf_hi] - count[s.tree.leaf_lo] == s.tree.leaf_hi - s.tree.leaf_lo
+    clusters = kept = 0
+    for links in s._links:
+        both = ~links.dead & (links.kind < 2) & inside[links.recv] & inside[links.emit]
+        clusters, kept = clusters + both.sum(), kept + (both & (links.epoch == 0)).sum()
+    assert kept > 0.9 * clusters > 0, (kept, clusters)
+    error = np.max(np.abs(B - B_fresh) / B_fresh)
+    monkeypatch.setattr(lk, "turn_gradients", lambda links, *args: np.zeros(int(links.bounds[2]), dtype=bool))
+    _, B_unturned, B_fresh_unturned = solve()
+    assert error < 1e-5, error
+    assert np.max(np.abs(B_unturned - B_fresh_unturned) / B_fresh_unturned) > 100 * error
+
+
 def test_incremental_sees_a_part_that_moves_away_and_back():
     """A part bends, then returns to rest: links recomputed while it was bent
     are judged against the geometry they were computed at, so at rest the
