@@ -155,6 +155,7 @@ class SubsurfaceSolver:
         self._history = None  # node geometry the kept coefficients were computed at
         self._moved = False
         self._deferred = 0  # stale links an update budget left for later solves
+        self._scores = None  # their staleness, by part (``_relink_scored``)
         self._link_stats = {}
         self._geometry_seconds = 0.0
         self._geometry()
@@ -253,7 +254,7 @@ class SubsurfaceSolver:
         """Refine and compute every coefficient, from scratch; the history of
         geometries starts again with the current one (none on the fly)."""
         self._history = None if self.mode == "on-the-fly" else lk.History(self.geom, self._corners(), _HISTORY_ROWS)
-        self._deferred = 0
+        self._deferred, self._scores = 0, None
         links, tested, t_refine = self._refine()
         seconds = self._coefficients(links)
         self._link_stats = self._stats([links], tested, t_refine, seconds, links.count, links.count)
@@ -272,8 +273,13 @@ class SubsurfaceSolver:
         if len(parts) > _MAX_PARTS:
             parts = _merge(parts)
         history = self._history
-        motion = history.motion(self.geom, self.material)
         limit = 0.1 * self.oracle.relative
+        scores = self._scores
+        self._scores = None
+        if not self._moved and scores is not None and all(scores.get(id(p), (None,))[0] is p for p in parts):
+            # Nothing moved since the last solve, which kept its scores.
+            return self._relink_scored(parts, [scores[id(p)][1] for p in parts], E_node)
+        motion = history.motion(self.geom, self.material)
         if self.update_budget is None:
             # Every 64th link first: a whole-mesh deformation goes straight
             # to a new link set, without scoring every link.
@@ -285,13 +291,23 @@ class SubsurfaceSolver:
             if hits > 0.6 * sum(i.size for i in sample):
                 return self._link()
         score = [self._staleness(p, motion, limit) for p in parts]
-        stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
         if self._moved:
-            # Kept links to cluster receivers turn their gradients with their ends.
+            # Kept links to cluster receivers turn their gradients with their
+            # ends; those that cannot turn are stale.
             row = history.rows - 1
             moved = np.any(lk.components(self.geom, np.float32) != history.data[:, row], axis=0)
-            for p, m in zip(parts, stale, strict=True):
-                m[: p.bounds[2]] |= lk.turn_gradients(p, self.geom, history, row, moved)
+            for p, sc in zip(parts, score, strict=True):
+                bad = np.flatnonzero(lk.turn_gradients(p, self.geom, history, row, moved))
+                sc[bad] = np.maximum(sc[bad], 2.0 * limit)
+        return self._relink_scored(parts, score, E_node)
+
+    def _relink_scored(self, parts, score, E_node):
+        """``_relink`` once each link of ``parts`` has its staleness
+        ``score`` (k,); keeps the scores when links are left deferred, for
+        the solves that settle them (no motion in between: same scores)."""
+        history = self._history
+        limit = 0.1 * self.oracle.relative
+        stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
         if self.update_budget is None and n_stale > 0.5 * n_live:
             return self._link()
@@ -315,9 +331,14 @@ class SubsurfaceSolver:
                 keep = oldest & same[p.recv] & same[p.emit]
                 p.epoch[keep] = now
                 m |= oldest & ~keep
-        parts = self._relink_stale(parts, stale, now)
-        history.compact(parts)
-        return parts
+        kept = self._relink_stale(parts, stale, now)
+        history.compact(kept)
+        if self._deferred:
+            for sc, m in zip(score, stale, strict=True):
+                sc[m] = 0.0  # recomputed now
+            self._scores = {id(p): (p, sc) for p, sc in zip(parts, score, strict=True)}
+            self._scores.update({id(p): (p, np.zeros(p.recv.shape[0])) for p in kept if id(p) not in self._scores})
+        return kept
 
     def _priority(self, parts, stale, score, E_node):
         """Per part, the stale links (indices) and their staleness times

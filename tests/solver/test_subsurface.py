@@ -112,11 +112,14 @@ def test_a_budgeted_update_settles_on_the_unbudgeted_answer():
     """With a budget, an update leaves stale links for later (counted); the
     solves after it, with no new geometry, recompute them, those that
     matter most first, each within the budget, until none are left and the
-    answer is the unbudgeted one; then a solve recomputes nothing."""
+    answer is the unbudgeted one; then a solve recomputes nothing. Those
+    solves take the staleness the update scored (nothing moved since)."""
     expected, budgeted, E = _budgeted_pair()
     B = budgeted.face_radiosity(E)
     deferred = [budgeted.stats["deferred"]]
     errors = [np.max(np.abs(B - expected) / expected)]
+    scored = []
+    budgeted._staleness = lambda *args: scored.append(args) or SubsurfaceSolver._staleness(budgeted, *args)
     while deferred[-1]:
         B = budgeted.face_radiosity(E)
         assert budgeted.stats["recomputed"] <= 200 + budgeted.stats["new_links"]
@@ -125,6 +128,7 @@ def test_a_budgeted_update_settles_on_the_unbudgeted_answer():
         assert len(deferred) < 100, deferred
     assert len(deferred) > 3 and all(a > b for a, b in itertools.pairwise(deferred)), deferred
     assert errors[0] > 1e-3 and errors[-1] < 1e-5, errors
+    assert not scored
     budgeted.face_radiosity(E)
     assert budgeted.stats["recomputed"] == 0 and budgeted.stats["deferred"] == 0
     assert all(int(p.epoch[~p.dead].max(initial=0)) < budgeted._history.rows for p in budgeted._links)
