@@ -542,26 +542,44 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
 
 
 @_jit
-def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children):
-    """One round of ``links.refine`` after the oracle's test: the accepted
-    links (receivers, emitters, cubature), the leaf pairs that become near
-    links, and the next round's candidates, each failing link opening the
-    larger of its nodes that is over budget and can open (never a leaf)."""
-    k = r.shape[0]
+def _opens_emitter(ri, ei, bad_e, bad_r, is_leaf, radius):
+    """Whether a failing link (ri, ei) opens its emitter (else its
+    receiver): the larger of the nodes that are over budget and can open,
+    never a leaf."""
+    size_e = -1.0 if (is_leaf[ei] or bad_e <= 1.0) else radius[ei]
+    size_r = -1.0 if (is_leaf[ri] or bad_r <= 1.0) else radius[ri]
+    return not is_leaf[ei] and (size_e >= size_r or is_leaf[ri])
+
+
+@_jit
+def round_counts(r, e, bad_e, bad_r, is_leaf, radius, child_ptr, first, last, counts):
+    """Into ``counts`` (3,): how many of the candidates [first, last) of a
+    ``links.refine`` round the oracle accepts, how many become near links,
+    and how many candidates they open for the next round (``round_write``)."""
     n_far = n_near = n_next = 0
-    for i in range(k):
-        ok = bad_e[i] <= 1.0 and bad_r[i] <= 1.0
-        if ok:
+    for i in range(first, last):
+        ri, ei = r[i], e[i]
+        if bad_e[i] <= 1.0 and bad_r[i] <= 1.0:
             n_far += 1
-        elif is_leaf[r[i]] and is_leaf[e[i]]:
+        elif is_leaf[ri] and is_leaf[ei]:
             n_near += 1
         else:
-            n_next += max(child_ptr[r[i] + 1] - child_ptr[r[i]], child_ptr[e[i] + 1] - child_ptr[e[i]])
-    far_r, far_e, far_c = np.empty(n_far, np.int64), np.empty(n_far, np.int64), np.empty(n_far, np.bool_)
-    near_r, near_e = np.empty(n_near, np.int64), np.empty(n_near, np.int64)
-    next_r, next_e = np.empty(n_next, np.int64), np.empty(n_next, np.int64)
-    a = b = c = 0
-    for i in range(k):
+            node = ei if _opens_emitter(ri, ei, bad_e[i], bad_r[i], is_leaf, radius) else ri
+            n_next += child_ptr[node + 1] - child_ptr[node]
+    counts[0], counts[1], counts[2] = n_far, n_near, n_next
+
+
+# fmt: off
+@_jit
+def round_write(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, first, last, at, far_r,
+                far_e, far_c, near_r, near_e, next_r, next_e):
+# fmt: on
+    """One round of ``links.refine`` after the oracle's test, for candidates
+    [first, last), written from offsets ``at`` (3,) (``round_counts``): the
+    accepted links (receivers, emitters, cubature), the leaf pairs that
+    become near links, and the next round's candidates (``_opens_emitter``)."""
+    a, b, c = at[0], at[1], at[2]
+    for i in range(first, last):
         ri, ei = r[i], e[i]
         if bad_e[i] <= 1.0 and bad_r[i] <= 1.0:
             far_r[a], far_e[a], far_c[a] = ri, ei, cubature[i]
@@ -571,9 +589,7 @@ def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, child
             near_r[b], near_e[b] = ri, ei
             b += 1
             continue
-        size_e = -1.0 if (is_leaf[ei] or bad_e[i] <= 1.0) else radius[ei]
-        size_r = -1.0 if (is_leaf[ri] or bad_r[i] <= 1.0) else radius[ri]
-        if not is_leaf[ei] and (size_e >= size_r or is_leaf[ri]):
+        if _opens_emitter(ri, ei, bad_e[i], bad_r[i], is_leaf, radius):
             for j in range(child_ptr[ei], child_ptr[ei + 1]):
                 next_r[c], next_e[c] = ri, children[j]
                 c += 1
@@ -581,7 +597,27 @@ def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, child
             for j in range(child_ptr[ri], child_ptr[ri + 1]):
                 next_r[c], next_e[c] = children[j], ei
                 c += 1
-    return far_r, far_e, far_c, near_r, near_e, next_r[:c], next_e[:c]
+
+
+def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, counts):
+    """``round_write`` over all candidates of a round, shared between
+    threads, from the ``round_counts`` of each ``CHUNK`` of them (``counts``
+    (chunks, 3)): far (receivers, emitters, cubature), near (receivers,
+    emitters) and the next round's (receivers, emitters)."""
+    k = r.shape[0]
+    at = np.cumsum(counts, axis=0) - counts
+    n_far, n_near, n_next = counts.sum(axis=0)
+    far_r, far_e, far_c = np.empty(n_far, np.int64), np.empty(n_far, np.int64), np.empty(n_far, np.bool_)
+    near_r, near_e = np.empty(n_near, np.int64), np.empty(n_near, np.int64)
+    next_r, next_e = np.empty(n_next, np.int64), np.empty(n_next, np.int64)
+    args = (r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children)
+    out = (far_r, far_e, far_c, near_r, near_e, next_r, next_e)
+
+    def part(lo, hi):
+        round_write(*args, lo, hi, at[lo // CHUNK], *out)
+
+    parallel_map(part, k)
+    return far_r, far_e, far_c, near_r, near_e, next_r, next_e
 
 
 @_jit

@@ -271,16 +271,18 @@ def refine(tree, geom, material, oracle, start=None):
     tested = 0
     while r_cand.size:
         tested += r_cand.size
-        bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
         if compiled.ENABLED:
             args = (is_leaf, geom.radius, tree.child_ptr, tree.children)
+            counts = np.zeros((-(-r_cand.size // compiled.CHUNK), 3), np.int64)
+            bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle, (args, counts))
             far_r, far_e, far_c, near_r, near_e, r_cand, e_cand = compiled.refine_round(
-                r_cand, e_cand, bad_e, bad_r, cubature, *args
+                r_cand, e_cand, bad_e, bad_r, cubature, *args, counts
             )
             far.append(np.stack([far_r, far_e], axis=1))
             cub.append(far_c)
             near.append(np.stack([near_r, near_e], axis=1))
             continue
+        bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
         leaf_r, leaf_e = is_leaf[r_cand], is_leaf[e_cand]
         both = ~ok & leaf_r & leaf_e
@@ -301,13 +303,22 @@ def refine(tree, geom, material, oracle, start=None):
     return np.concatenate(far), np.concatenate(cub), np.concatenate(near), tested
 
 
-def link_badness(geom, is_leaf, r, e, material, oracle):
+def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
     """``_link_badness`` in blocks small enough for the temporaries to stay
     in cache, in single precision: the oracle compares estimates with
-    budgets, which need no more (and it runs twice as fast)."""
+    budgets, which need no more (and it runs twice as fast). With the
+    compiled kernels, ``round_counts`` (tree arrays, counts) also has each
+    block count its refinement round (``compiled.round_counts``) while its
+    links are in cache."""
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
     geom = oracle_geometry(geom, oracle)
+
+    def count(lo, hi):
+        if round_counts is not None:
+            (leaf, radius, child_ptr, _), counts = round_counts
+            compiled.round_counts(r, e, bad_e, bad_r, leaf, radius, child_ptr, lo, hi, counts[lo // compiled.CHUNK])
+
     if compiled.ENABLED and isinstance(oracle, Oracle):
         m = material
 
@@ -318,6 +329,7 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
                 oracle.relative, oracle.emitter_scale, oracle.receiver_scale, bad_e[lo:hi], bad_r[lo:hi],
                 cubature[lo:hi],
             )  # fmt: skip
+            count(lo, hi)
 
         compiled.parallel_map(part, k)
         return bad_e, bad_r, cubature
@@ -326,6 +338,8 @@ def link_badness(geom, is_leaf, r, e, material, oracle):
         bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = _link_badness(geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle)
 
     _for_blocks(block, k, _BLOCK)
+    if round_counts is not None:
+        compiled.parallel_map(count, k)
     return bad_e, bad_r, cubature
 
 

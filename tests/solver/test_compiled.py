@@ -277,7 +277,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     import sys
     from pathlib import Path
 
-    used = ["link_badness", "refine_round", "arrange", "far_coefficients", "form_factor", "gather",
+    used = ["link_badness", "round_counts", "round_write", "arrange", "far_coefficients", "form_factor", "gather",
             "push_down", "staleness", "turn_gradients", "face_frames", "point_scale", "rasterize_depth",
             "shadow_visibility"]  # fmt: skip
     code = (
