@@ -4,6 +4,7 @@ the leaves (with the far links' first-order terms), on arrays in tree order.
 """
 
 import itertools
+import os
 
 import numpy as np
 
@@ -40,7 +41,17 @@ def gather(recv, emit, rows, E_channels, out, starts=None):
         return out
     if compiled.ENABLED:
         if starts is None:
-            compiled.gather(recv, emit, rows, E_channels, out, np.zeros(0, np.int64))
+            # Unsorted links: each thread adds into its own copy of ``out``.
+            share = -(-recv.size // (os.cpu_count() or 1))
+            outs = [out] + [np.zeros_like(out) for _ in range(1, -(-recv.size // share))]
+            none = np.zeros(0, np.int64)
+
+            def piece(lo, hi):
+                compiled.gather(recv[lo:hi], emit[lo:hi], rows[:, :, lo:hi], E_channels, outs[lo // share], none)
+
+            compiled.parallel_map(piece, recv.size, share)
+            for other in outs[1:]:
+                out += other
             return out
         # Threads take whole receivers, so that none adds to another's rows.
         cut = np.unique(np.r_[np.searchsorted(starts, np.arange(0, recv.size, compiled.CHUNK)), starts.size])
