@@ -974,17 +974,18 @@ def rasterize_depth(x, y, q, corners, res, perspective, buf):
         y0, y1, y2 = y[i0], y[i1], y[i2]
         q0, q1, q2 = q[i0], q[i1], q[i2]
         det = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-        if abs(det) > 1e-12:
+        lo_x = int(min(max(math.ceil(min(x0, x1, x2) - 0.5), 0), res))
+        lo_y = int(min(max(math.ceil(min(y0, y1, y2) - 0.5), 0), res))
+        hi_x = int(min(max(math.floor(max(x0, x1, x2) - 0.5), -1), res - 1))
+        hi_y = int(min(max(math.floor(max(y0, y1, y2) - 0.5), -1), res - 1))
+        # Most triangles of a fine mesh cover no texel centre: only their centroid's texel.
+        if abs(det) > 1e-12 and lo_x <= hi_x and lo_y <= hi_y:
             inv = 1.0 / det
             A1, B1 = (y2 - y0) * inv, (x0 - x2) * inv
             A2, B2 = (y0 - y1) * inv, (x1 - x0) * inv
             C1, C2 = -(A1 * x0 + B1 * y0), -(A2 * x0 + B2 * y0)
             dq1, dq2 = q1 - q0, q2 - q0
             Aq, Bq, Cq = A1 * dq1 + A2 * dq2, B1 * dq1 + B2 * dq2, q0 + C1 * dq1 + C2 * dq2
-            lo_x = int(min(max(math.ceil(min(x0, x1, x2) - 0.5), 0), res))
-            lo_y = int(min(max(math.ceil(min(y0, y1, y2) - 0.5), 0), res))
-            hi_x = int(min(max(math.floor(max(x0, x1, x2) - 0.5), -1), res - 1))
-            hi_y = int(min(max(math.floor(max(y0, y1, y2) - 0.5), -1), res - 1))
             for iy in range(lo_y, hi_y + 1):
                 py = iy + 0.5
                 for ix in range(lo_x, hi_x + 1):
