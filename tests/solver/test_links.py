@@ -135,3 +135,46 @@ def test_magnitude_aware_oracle_beats_the_solid_angle_oracle():
                 break
             tolerance *= 1.05
         assert links_o <= links_p and err_o < err_p / 1.5, (e, tolerance, links_p, err_p, links_o, err_o)
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+def test_turned_gradients_follow_a_rotation_and_refuse_an_undefined_frame(monkeypatch, kernels):
+    """Two links to a cluster receiver at the origin (normal +z): one from an
+    emitter off to the side, one from an emitter straight above it with the
+    same normal (a frame about the normal that nothing fixes). After all
+    three nodes turn by R, the first link's gradients are R times what they
+    were; the second is refused and left alone; a third link whose ends did
+    not move is left alone."""
+    from types import SimpleNamespace
+
+    from addon.solver import compiled
+    from addon.solver.hierarchy import NodeGeometry
+
+    if kernels and not compiled.ENABLED:
+        pytest.skip("numba is not importable here: the numpy code is tested by the other case")
+    monkeypatch.setattr(compiled, "ENABLED", kernels)
+
+    def geometry(centroid, normal):
+        n = len(centroid)
+        return NodeGeometry(np.ones(n), centroid, normal, np.ones(n), np.ones(n), np.zeros((n, 6)))
+
+    c0 = np.array([[0.0, 0.0, 0.0], [10.0, 2.0, 1.0], [0.0, 0.0, 8.0], [30.0, 0.0, 0.0]])
+    n0 = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    a = 0.7
+    R = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    c1, n1 = c0 @ R.T, n0 @ R.T
+    c1[3], n1[3] = c0[3], n0[3]
+    rng = np.random.default_rng(1)
+    coef = rng.normal(size=(7, 3, 3)).astype(np.float32)
+    links = SimpleNamespace(
+        bounds=np.array([0, 3, 3, 3, 3, 3]), recv=np.array([0, 0, 3]), emit=np.array([1, 2, 3]),
+        dead=np.zeros(3, dtype=bool), cluster_coef=coef.copy(),
+    )  # fmt: skip
+    history = SimpleNamespace(data=lk.components(geometry(c0, n0), np.float32)[:, None, :])
+    moved = np.array([True, True, True, False])
+    bad = lk.turn_gradients(links, geometry(c1, n1), history, 0, moved)
+    assert bad.tolist() == [False, True, False]
+    for block in (slice(1, 4), slice(4, 7)):
+        np.testing.assert_allclose(links.cluster_coef[block, :, 0], R @ coef[block, :, 0], atol=1e-6)
+    np.testing.assert_array_equal(links.cluster_coef[0], coef[0])
+    np.testing.assert_array_equal(links.cluster_coef[:, :, 1:], coef[:, :, 1:])
