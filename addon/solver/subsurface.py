@@ -265,11 +265,12 @@ class SubsurfaceSolver:
         (a list of ``Links``). Stale links are those whose nodes moved enough
         since their coefficients were computed (their epoch's geometry) to
         change them by more than a tenth of the tolerance
-        (``links.staleness``, ``_staleness``). When more than half
-        are stale (and there is no ``update_budget``), the links are made
-        again from scratch (matching the old set to keep the rest measured
-        no faster); otherwise only the stale links are re-tested
-        (``_relink_stale``)."""
+        (``links.staleness``, ``_staleness``); kept links to cluster
+        receivers turn their gradients with their ends
+        (``links.turn_gradients``). When more than half are stale (and
+        there is no ``update_budget``), the links are made again from
+        scratch (matching the old set to keep the rest measured no faster);
+        otherwise only the stale links are re-tested (``_relink_stale``)."""
         if len(parts) > _MAX_PARTS:
             parts = _merge(parts)
         history = self._history
