@@ -964,11 +964,12 @@ def point_scale(points, normals, position, radius2, soft, spot, direction, cos_h
 
 
 @_jit
-def rasterize_depth(x, y, q, corners, res, perspective, buf):
-    """``irradiance._rasterize_depth`` into ``buf`` (res * res,) float32, +inf
-    where nothing covers: per triangle, the texels of its bounding box whose
-    centres it covers, and the texel under its centroid."""
-    for t in range(corners.shape[1]):
+def rasterize_depth(x, y, q, corners, res, perspective, buf, first, last):
+    """``irradiance._rasterize_depth`` of triangles [first, last) into
+    ``buf`` (res * res,) float32, +inf where nothing covers: per triangle,
+    the texels of its bounding box whose centres it covers, and the texel
+    under its centroid."""
+    for t in range(first, last):
         i0, i1, i2 = corners[0, t], corners[1, t], corners[2, t]
         x0, x1, x2 = x[i0], x[i1], x[i2]
         y0, y1, y2 = y[i0], y[i1], y[i2]

@@ -13,6 +13,7 @@ strength 1 shows its colour. A white diffuse surface therefore renders as
 """
 
 import functools
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -354,8 +355,17 @@ def _rasterize_depth(x, y, q, corners, res, perspective):
     """
     x, y, q = (np.asarray(a, dtype=np.float32) for a in (x, y, q))
     if compiled.ENABLED:
-        buf = np.full(res * res, np.inf, dtype=np.float32)
-        return compiled.rasterize_depth(x, y, q, np.asarray(corners, np.int64), res, perspective, buf).reshape(res, res)
+        # A map per thread over its share of the triangles, then the nearest.
+        corners = np.asarray(corners, np.int64)
+        T = corners.shape[1]
+        share = max(-(-T // (os.cpu_count() or 1)), 1)
+        bufs = np.full((max(-(-T // share), 1), res * res), np.inf, dtype=np.float32)
+
+        def part(lo, hi):
+            compiled.rasterize_depth(x, y, q, corners, res, perspective, bufs[lo // share], lo, hi)
+
+        compiled.parallel_map(part, T, share)
+        return (bufs[0] if len(bufs) == 1 else bufs.min(axis=0)).reshape(res, res)
     x0, x1, x2 = np.take(x, corners)
     y0, y1, y2 = np.take(y, corners)
     q0, q1, q2 = np.take(q, corners)
