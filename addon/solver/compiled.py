@@ -93,7 +93,7 @@ def _pole_term(s, z, sigma):
 
 # fmt: off
 @_jit
-def link_badness(centroid, normal, radius, area, flatness, is_leaf, r, e, z_r, z_v, sigma, transport_scale,
+def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z_r, z_v, sigma, transport_scale,
                  absolute, relative, emitter_scale, receiver_scale, bad_e, bad_r, cubature):
 # fmt: on
     """``links._link_badness`` for the default oracle, into ``bad_e``,
@@ -119,8 +119,7 @@ def link_badness(centroid, normal, radius, area, flatness, is_leaf, r, e, z_r, z
         if leaf_r:
             r_r = 0.0
         else:
-            spread = zv_max * math.sqrt(max(2.0 * (1.0 - flatness[a]), 0.0))
-            r_r = max(radius[a], spread)
+            r_r = max(radius[a], zv_max * normal_spread[a])
         leaf_e = is_leaf[b]
         A = area[b]
         be, br, cub, overlap = 0.0, 0.0, False, False
@@ -868,11 +867,14 @@ def sum_up(sums, child_ptr, children, n_leaves):
 
 
 @_jit
-def node_geometry(sums, own, leaf_lo, leaf_hi, first, last, area, centroid, normal, flatness, radius, second):
+def node_geometry(sums, own, leaf_lo, leaf_hi, degenerate, first, last, area, centroid, normal, flatness, radius,
+                  second, spread):
     """``hierarchy.node_geometry`` for nodes [first, last) from their
     ``sums`` (``sum_up``) and the leaves' own radii ``own`` (L,): the radius
     is the farthest leaf corner from the centroid (exact for a leaf; for a
-    cluster over its leaves: centroid distance plus own radius)."""
+    cluster over its leaves: centroid distance plus own radius), and the
+    normal spread the farthest leaf normal from the node's, over leaves whose
+    area exceeds ``degenerate`` times their radius squared."""
     L = own.shape[0]
     for n in range(first, last):
         row = sums[n]
@@ -897,12 +899,20 @@ def node_geometry(sums, own, leaf_lo, leaf_hi, first, last, area, centroid, norm
             second[n, :] = 0.0
         if n < L:
             radius[n] = own[n]
+            spread[n] = 0.0
         else:
-            far = 0.0
+            far = turn = 0.0
             for t in range(lo, hi):
                 c = sums[t]
                 far = max(far, math.sqrt((c[13] - g0) ** 2 + (c[14] - g1) ** 2 + (c[15] - g2) ** 2) + own[t])
+                length = math.sqrt(c[4] ** 2 + c[5] ** 2 + c[6] ** 2)
+                if c[0] > degenerate * own[t] * own[t] and length > 0:
+                    d0 = c[4] / length - normal[n, 0]
+                    d1 = c[5] / length - normal[n, 1]
+                    d2 = c[6] / length - normal[n, 2]
+                    turn = max(turn, math.sqrt(d0 * d0 + d1 * d1 + d2 * d2))
             radius[n] = far
+            spread[n] = turn
 
 
 @_jit

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import compiled
+from .mesh import DEGENERATE_AREA
 
 
 @dataclass(frozen=True)
@@ -161,6 +162,11 @@ class NodeGeometry:
     second_moment : (n, 6) float64
         Area-weighted covariance of the node's surface about its centroid
         (xx, yy, zz, xy, xz, yz), mm^2.
+    normal_spread : (n,) float64
+        Largest ``|n_l - normal|`` over the unit normals n_l of the node's
+        leaves (those with an area): how far the push-down's normal term
+        reaches for any one of them. 0 for a leaf. A tiny face folded back
+        in a flat cluster barely moves ``flatness``, but this sees it.
     """
 
     area: np.ndarray
@@ -169,6 +175,7 @@ class NodeGeometry:
     flatness: np.ndarray
     radius: np.ndarray
     second_moment: np.ndarray
+    normal_spread: np.ndarray
     _components: dict = field(default_factory=dict, repr=False, compare=False)
 
     def components(self, dtype=np.float64):
@@ -257,7 +264,12 @@ def node_geometry(tree, triangles):
     starts = np.flatnonzero(np.r_[True, node[1:] != node[:-1]])
     radius[node[starts]] = np.maximum.reduceat(reach, starts)
     radius[:L] = np.sqrt(np.max(np.sum((tri - centroid[:L, None, :]) ** 2, axis=2), axis=1))
-    return NodeGeometry(area, centroid, normal, flatness, radius, second)
+    # Slivers' normals mean nothing (mesh.DEGENERATE_AREA).
+    sized = area[:L] > DEGENERATE_AREA * leaf_r**2
+    turned = np.where(sized[leaf, None], normal[leaf] - normal[node], 0.0)
+    spread = np.zeros(tree.n_nodes)
+    spread[node[starts]] = np.maximum.reduceat(np.linalg.norm(turned, axis=1), starts)
+    return NodeGeometry(area, centroid, normal, flatness, radius, second, spread)
 
 
 def _compiled_geometry(tree, tri):
@@ -267,8 +279,8 @@ def _compiled_geometry(tree, tri):
     sums, own = np.empty((n, 16)), np.empty(L)
     compiled.parallel_map(lambda lo, hi: compiled.leaf_sums(tri, lo, hi, sums, own), L)
     compiled.sum_up(sums, tree.child_ptr, tree.children, L)
-    geom = NodeGeometry(np.empty(n), np.empty((n, 3)), np.empty((n, 3)), np.empty(n), np.empty(n), np.empty((n, 6)))
-    out = (geom.area, geom.centroid, geom.normal, geom.flatness, geom.radius, geom.second_moment)
-    args = (sums, own, tree.leaf_lo, tree.leaf_hi)
+    geom = NodeGeometry(*(np.empty(shape) for shape in (n, (n, 3), (n, 3), n, n, (n, 6), n)))
+    out = (geom.area, geom.centroid, geom.normal, geom.flatness, geom.radius, geom.second_moment, geom.normal_spread)
+    args = (sums, own, tree.leaf_lo, tree.leaf_hi, DEGENERATE_AREA)
     compiled.parallel_map(lambda lo, hi: compiled.node_geometry(*args, lo, hi, *out), n, 1 << 13)
     return geom

@@ -324,7 +324,7 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
 
         def part(lo, hi):
             compiled.link_badness(
-                geom.centroid, geom.normal, geom.radius, geom.area, geom.flatness, is_leaf, r[lo:hi], e[lo:hi],
+                geom.centroid, geom.normal, geom.radius, geom.area, geom.normal_spread, is_leaf, r[lo:hi], e[lo:hi],
                 m.z_r, m.z_v, m.sigma_tr, m.alpha_prime / (4.0 * np.pi), oracle.absolute * m.total_diffuse_reflectance,
                 oracle.relative, oracle.emitter_scale, oracle.receiver_scale, bad_e[lo:hi], bad_r[lo:hi],
                 cubature[lo:hi],
@@ -347,7 +347,7 @@ class _Single:
     """The node geometry the oracle reads, in single precision."""
 
     def __init__(self, geom):
-        for name in ("centroid", "normal", "radius", "area", "flatness"):
+        for name in ("centroid", "normal", "radius", "area", "flatness", "normal_spread"):
             setattr(self, name, getattr(geom, name).astype(np.float32))
 
 
@@ -406,9 +406,9 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
     a leaf emitter can instead take the 7-point rule, whose error is below
     ``0.1 (eta/2)^6``, ``eta = 2 r / sep`` (``form_factor``). A cluster
     receiver's error after the first-order push-down is about ``q^2 / 2``
-    (its normal spread, from its flatness, moves the poles by about
-    ``z_v sqrt(2 (1 - A'/A))``); a leaf receiver's is zero (it is evaluated at
-    its own centroid). The link's transport is bounded by a point sample at
+    (the normal term moves a leaf's poles by up to ``z_v`` times the node's
+    ``normal_spread``, which counts as its extent where larger); a leaf
+    receiver's is zero (it is evaluated at its own centroid). The link's transport is bounded by a point sample at
     the closest approach.
     """
     if isinstance(oracle, SolidAngleOracle):
@@ -420,7 +420,7 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
     leaf_r = np.take(is_leaf, r)
     # A leaf receiver is one point (its centroid): only the emitter's extent counts.
     reach = np.where(leaf_r, 0.0, radius_r) + r_e
-    spread = float(material.z_v.max()) * np.sqrt(np.maximum(2.0 * (1.0 - np.take(geom.flatness, r)), 0.0))
+    spread = float(material.z_v.max()) * np.take(geom.normal_spread, r)
     r_r = np.where(leaf_r, 0.0, np.maximum(radius_r, spread))
     leaf_e = np.take(is_leaf, e)
     area = np.take(geom.area, e)

@@ -115,8 +115,9 @@ def test_gather_matches(monkeypatch, c):
 
 @pytest.mark.parametrize("hierarchy", ["clusters", "subdivision"])
 def test_node_geometry_matches(monkeypatch, hierarchy):
-    """Every node's area, centroid, normal, flatness, radius and second
-    moment, with a zero-area leaf and a folded pair among the faces."""
+    """Every node's area, centroid, normal, flatness, radius, second moment
+    and normal spread, with a zero-area leaf and a folded pair among the
+    faces."""
     v, f = ball(3)
     v = v.copy()
     v[f[0, 1]] = v[f[0, 0]]
@@ -136,6 +137,8 @@ def test_node_geometry_matches(monkeypatch, hierarchy):
     np.testing.assert_allclose(a.second_moment[sized], b.second_moment[sized], rtol=1e-9, atol=1e-10 * scale)
     oriented = b.flatness > 1e-9
     np.testing.assert_allclose(a.normal[oriented], b.normal[oriented], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(a.normal_spread[oriented], b.normal_spread[oriented], rtol=1e-9, atol=1e-9)
+    assert b.normal_spread.max() > 1.0
 
 
 def _bumped(steps, height, E=None):

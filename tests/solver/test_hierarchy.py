@@ -108,6 +108,33 @@ def test_node_geometry_sums_and_bounds():
     # A closed sphere's normals cancel at the root; a leaf is flat.
     assert g.flatness[tree.root] < 1e-3
     np.testing.assert_allclose(g.flatness[: tree.n_leaves], 1.0)
+    # The normal spread is the farthest leaf normal from each node's, by
+    # brute force over the leaves; a leaf's is 0.
+    assert np.all(g.normal_spread[: tree.n_leaves] == 0)
+    unit = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    for i in np.flatnonzero(~tree.is_leaf)[::5]:
+        mine = unit[tree.order[tree.leaf_lo[i] : tree.leaf_hi[i]]]
+        np.testing.assert_allclose(g.normal_spread[i], np.linalg.norm(mine - g.normal[i], axis=1).max(), rtol=1e-9)
+
+
+def test_normal_spread_sees_a_tiny_folded_face():
+    """A tiny face folded back in a flat sheet leaves the flatness of the
+    clusters above its nearest at about 1, but all their normal spreads near
+    2."""
+    v, f = grid(16, size=60.0)
+    # On edge 0-1 of the sheet's rim, a point just inside, over the sheet.
+    v = np.concatenate([v, [[0.1, 1.9, 0.05]]])
+    f = np.concatenate([f, [[0, 1, len(v) - 1]]])
+    tree = build_cluster_tree(v, f)
+    g = node_geometry(tree, v[f])
+    leaf = np.flatnonzero(tree.order == len(f) - 1)[0]
+    node, above = leaf, []
+    while tree.parent[node] >= 0:
+        node = tree.parent[node]
+        above.append(node)
+    assert g.normal[leaf] @ g.normal[above[0]] < -0.85
+    assert np.all(g.flatness[above[2:]] > 0.99) and np.all(g.normal_spread[above] > 1.9)
 
 
 def test_second_moment_of_a_flat_square():

@@ -156,7 +156,7 @@ def test_turned_gradients_follow_a_rotation_and_refuse_an_undefined_frame(monkey
 
     def geometry(centroid, normal):
         n = len(centroid)
-        return NodeGeometry(np.ones(n), centroid, normal, np.ones(n), np.ones(n), np.zeros((n, 6)))
+        return NodeGeometry(np.ones(n), centroid, normal, np.ones(n), np.ones(n), np.zeros((n, 6)), np.zeros(n))
 
     c0 = np.array([[0.0, 0.0, 0.0], [10.0, 2.0, 1.0], [0.0, 0.0, 8.0], [30.0, 0.0, 0.0]])
     n0 = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])

@@ -229,6 +229,36 @@ def test_incremental_keeps_links_within_a_part_that_moves_rigidly():
     assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
 
 
+def test_a_tiny_face_folded_back_gets_its_own_links():
+    """A thin disc (a ball flattened to a tenth) with one face split so that
+    a tiny triangle folds back over an edge, as decimation leaves them: its
+    normal is nearly opposite its clusters', so the push-down's normal term
+    cannot reach it. The oracle counts each cluster's normal spread (its
+    leaves' farthest normal) as extent, so that B there is within 1% of brute
+    force (2.1e-2 off when the spread came from the flatness, which a tiny
+    face barely moves)."""
+    v, f = ball(5)
+    v = v * [1.0, 1.0, 0.1]
+    a, b, c = f[335]
+    n = np.cross(v[b] - v[a], v[c] - v[a])
+    n /= np.linalg.norm(n)
+    out = 0.5 * (v[a] + v[b]) - v[c]
+    out /= np.linalg.norm(out)
+    step = 0.08 * np.linalg.norm(v[b] - v[a])
+    v = np.concatenate([v, [0.5 * (v[a] + v[b]) + step * out + 0.3 * step * n]])
+    q = len(v) - 1
+    f = np.concatenate([np.delete(f, 335, axis=0), [[a, b, q], [b, c, q], [c, a, q]]])
+    fold = len(f) - 3
+    folded = np.cross(v[b] - v[a], v[q] - v[a])
+    assert folded @ n / np.linalg.norm(folded) < -0.8
+    E = np.ones((len(f), 3))
+    E[:, 0] += np.random.default_rng(0).random(len(f))
+    m = Material.preset("marble")
+    B = SubsurfaceSolver(v, f, m, mode="render").face_radiosity(E)
+    R = brute_force_radiosity(v, f, E, m, receivers=np.array([fold]))
+    assert np.max(np.abs(B[fold] - R[0]) / R[0]) < 0.01
+
+
 def _two_balls_one_turned(turn):
     """Two balls, the second turned by ``turn`` radians about z and shifted:
     vertices before and after, faces, and which vertices moved."""
