@@ -1,9 +1,10 @@
 """Compiled per-link kernels (numba), used in place of the numpy code when
 numba can be imported: the oracle's test and the refinement rounds, far and
 near coefficients, the gather, the push-down, node geometry, and for the
-incremental mode the staleness, the history's bookkeeping, the merge of
-link parts and the budget's priority, one link (or node) at a time in a
-loop.
+incremental mode the staleness, the turn of kept gradients, the history's
+bookkeeping, the merge of link parts and the budget's priority; and the
+lights' face frames, point and spot lights and shadow maps (rasterizer and
+lookups). One link (or node, or face) at a time in a loop.
 
 Each kernel computes what its numpy counterpart computes, named in its
 docstring; the numpy code stays the reference and the fallback (a Blender

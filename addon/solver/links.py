@@ -315,9 +315,8 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
     geom = oracle_geometry(geom, oracle)
 
     def count(lo, hi):
-        if round_counts is not None:
-            (leaf, radius, child_ptr, _), counts = round_counts
-            compiled.round_counts(r, e, bad_e, bad_r, leaf, radius, child_ptr, lo, hi, counts[lo // compiled.CHUNK])
+        (leaf, radius, child_ptr, _), counts = round_counts
+        compiled.round_counts(r, e, bad_e, bad_r, leaf, radius, child_ptr, lo, hi, counts[lo // compiled.CHUNK])
 
     if compiled.ENABLED and isinstance(oracle, Oracle):
         m = material
@@ -329,7 +328,8 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
                 oracle.relative, oracle.emitter_scale, oracle.receiver_scale, bad_e[lo:hi], bad_r[lo:hi],
                 cubature[lo:hi],
             )  # fmt: skip
-            count(lo, hi)
+            if round_counts is not None:
+                count(lo, hi)
 
         compiled.parallel_map(part, k)
         return bad_e, bad_r, cubature
@@ -347,7 +347,7 @@ class _Single:
     """The node geometry the oracle reads, in single precision."""
 
     def __init__(self, geom):
-        for name in ("centroid", "normal", "radius", "area", "flatness", "normal_spread"):
+        for name in ("centroid", "normal", "radius", "area", "normal_spread"):
             setattr(self, name, getattr(geom, name).astype(np.float32))
 
 
@@ -864,11 +864,12 @@ def relative_staleness(geom, corners, history, r, e, epoch, material, near):
 MIN_FRAME_SINE = 0.1
 
 
-def turn_gradients(links, geom, history, row, moved):
+def turn_gradients(links, now, then, moved):
     """Turn the position and normal gradients of ``links``' cluster-receiver
-    links (runs 0 and 1) that have an end ``moved`` (n,) bool since history
-    row ``row`` (the last solve's geometry), in place, by the rotation that
-    takes each link's pair frame then to its pair frame now. The frame's
+    links (runs 0 and 1) that have an end ``moved`` (n,) bool, in place, by
+    the rotation that takes each link's pair frame in ``then`` to its pair
+    frame in ``now``, node components (7, n) (``components``) of the last
+    solve's geometry (a ``History`` row) and of this one's. The frame's
     first axis is the receiver's normal, its second the offset to the
     emitter (or, where that is nearly along the normal, the emitter's
     normal), less their part along the first. A rigid motion of both ends
@@ -881,13 +882,11 @@ def turn_gradients(links, geom, history, row, moved):
     them (``MIN_FRAME_SINE``); they are to be recomputed.
     """
     kc = int(links.bounds[2])
-    now, then = components(geom), history.data[:, row]
     bad = np.zeros(kc, dtype=bool)
     if kc == 0:
         return bad
     r, e, dead, coef = links.recv[:kc], links.emit[:kc], links.dead[:kc], links.cluster_coef
     if compiled.ENABLED:
-        then = np.ascontiguousarray(then)
 
         def part(lo, hi):
             compiled.turn_gradients(r, e, dead, moved, now, then, MIN_FRAME_SINE, coef, bad, lo, hi)
@@ -895,8 +894,10 @@ def turn_gradients(links, geom, history, row, moved):
         compiled.parallel_map(part, kc, 1 << 18)
         return bad
     k = np.flatnonzero(~dead & (moved[r] | moved[e]))
-    pick = _pair_frames(then, r[k], e[k], np.zeros(k.size, dtype=bool))[1] < MIN_FRAME_SINE
-    F0, s0 = _pair_frames(then, r[k], e[k], pick)
+    F0, s0 = _pair_frames(then, r[k], e[k], np.zeros(k.size, dtype=bool))
+    pick = s0 < MIN_FRAME_SINE
+    if pick.any():
+        F0[pick], s0[pick] = _pair_frames(then, r[k[pick]], e[k[pick]], np.ones(int(pick.sum()), dtype=bool))
     F1, s1 = _pair_frames(now, r[k], e[k], pick)
     ok = (s0 >= MIN_FRAME_SINE) & (s1 >= MIN_FRAME_SINE)
     bad[k[~ok]] = True

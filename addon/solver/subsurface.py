@@ -274,7 +274,7 @@ class SubsurfaceSolver:
         if len(parts) > _MAX_PARTS:
             parts = _merge(parts)
         history = self._history
-        limit = 0.1 * self.oracle.relative
+        limit = self._stale_limit
         scores = self._scores
         self._scores = None
         if not self._moved and scores is not None and all(scores.get(id(p), (None,))[0] is p for p in parts):
@@ -295,10 +295,10 @@ class SubsurfaceSolver:
         if self._moved:
             # Kept links to cluster receivers turn their gradients with their
             # ends; those that cannot turn are stale.
-            row = history.rows - 1
-            moved = np.any(lk.components(self.geom, np.float32) != history.data[:, row], axis=0)
+            now, then = lk.components(self.geom), np.ascontiguousarray(history.data[:, history.rows - 1])
+            moved = np.any(lk.components(self.geom, np.float32) != then, axis=0)
             for p, sc in zip(parts, score, strict=True):
-                bad = np.flatnonzero(lk.turn_gradients(p, self.geom, history, row, moved))
+                bad = np.flatnonzero(lk.turn_gradients(p, now, then, moved))
                 sc[bad] = np.maximum(sc[bad], 2.0 * limit)
         return self._relink_scored(parts, score, E_node)
 
@@ -307,7 +307,7 @@ class SubsurfaceSolver:
         ``score`` (k,); keeps the scores when links are left deferred, for
         the solves that settle them (no motion in between: same scores)."""
         history = self._history
-        limit = 0.1 * self.oracle.relative
+        limit = self._stale_limit
         stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
         n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
         if self.update_budget is None and n_stale > 0.5 * n_live:
@@ -340,6 +340,12 @@ class SubsurfaceSolver:
             self._scores = {id(p): (p, sc) for p, sc in zip(parts, score, strict=True)}
             self._scores.update({id(p): (p, np.zeros(p.recv.shape[0])) for p in kept if id(p) not in self._scores})
         return kept
+
+    @property
+    def _stale_limit(self):
+        """Staleness beyond which a coefficient is recomputed: a tenth of the
+        tolerance."""
+        return 0.1 * self.oracle.relative
 
     def _priority(self, parts, stale, score, E_node):
         """Per part, the stale links (indices) and their staleness times

@@ -379,12 +379,12 @@ def test_turned_gradients_match(monkeypatch):
     w = v.copy()
     w[len(v) // 2 :] = (v[len(v) // 2 :] - [24.0, 0.0, 0.0]) @ R.T + [27.0, 1.0, -2.0]
     s.update_geometry(w)
-    links, history = s._links[0], s._history
-    moved = np.any(lk.components(s.geom, np.float32) != history.data[:, 0], axis=0)
+    links, then = s._links[0], np.ascontiguousarray(s._history.data[:, 0])
+    moved = np.any(lk.components(s.geom, np.float32) != then, axis=0)
 
     def turned():
         copy = dataclasses.replace(links, cluster_coef=links.cluster_coef.copy())
-        return copy.cluster_coef, lk.turn_gradients(copy, s.geom, history, 0, moved)
+        return copy.cluster_coef, lk.turn_gradients(copy, lk.components(s.geom), then, moved)
 
     (coef_a, bad_a), (coef_b, bad_b) = both(monkeypatch, turned)
     assert np.array_equal(bad_a, bad_b)

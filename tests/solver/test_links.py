@@ -170,9 +170,9 @@ def test_turned_gradients_follow_a_rotation_and_refuse_an_undefined_frame(monkey
         bounds=np.array([0, 3, 3, 3, 3, 3]), recv=np.array([0, 0, 3]), emit=np.array([1, 2, 3]),
         dead=np.zeros(3, dtype=bool), cluster_coef=coef.copy(),
     )  # fmt: skip
-    history = SimpleNamespace(data=lk.components(geometry(c0, n0), np.float32)[:, None, :])
+    then = lk.components(geometry(c0, n0), np.float32)
     moved = np.array([True, True, True, False])
-    bad = lk.turn_gradients(links, geometry(c1, n1), history, 0, moved)
+    bad = lk.turn_gradients(links, lk.components(geometry(c1, n1)), then, moved)
     assert bad.tolist() == [False, True, False]
     for block in (slice(1, 4), slice(4, 7)):
         np.testing.assert_allclose(links.cluster_coef[block, :, 0], R @ coef[block, :, 0], atol=1e-6)
