@@ -393,10 +393,76 @@ def _edge(lo, hi, beta, log_tol, expo, c, cut, g_form, p0, p1, p2, p3, margin):
     return total, lo, min(hi, -cut), max(lo, cut), hi
 
 
+@_jit
+def _series(R, t1, Lk, h, sigma, s_far, area, tol, max_terms, S, D):
+    """``form_factor._series_form`` for one pole (without its ``z``); NaN
+    where more than ``max_terms`` terms would be needed. ``S`` (3,) and
+    ``D`` (max_terms,) are scratch."""
+    h2 = h * h
+    for k in range(3):
+        S[k] = math.sqrt(R[k] * R[k] + t1[k] * t1[k] + h2)
+    d01 = 0.5 * (S[0] * S[0] + S[1] * S[1] - Lk[0] * Lk[0])
+    d12 = 0.5 * (S[1] * S[1] + S[2] * S[2] - Lk[1] * Lk[1])
+    d20 = 0.5 * (S[2] * S[2] + S[0] * S[0] - Lk[2] * Lk[2])
+    omega = 2.0 * math.atan2(2.0 * area * h, S[0] * S[1] * S[2] + d01 * S[2] + d12 * S[0] + d20 * S[1])
+    u = sigma * s_far
+    bound = tol * (1.0 + u) * math.exp(-u) * s_far * s_far * s_far * max(omega, 1e-300) / (area * h)
+    N = max_terms + 1
+    term = 0.5 * u * u
+    for n in range(3, max_terms + 2):
+        term *= u * (n - 1) / (n * (n - 2))
+        if n >= 2.0 * u and 2.0 * term <= bound:
+            N = n - 1
+            break
+    if N > max_terms:
+        return np.nan
+    M = N - 3
+    for j in range(M + 2):
+        D[j] = 0.0
+    for k in range(3):
+        d, L = R[k], Lk[k]
+        ta, tb = t1[k], t1[k] + L
+        Sa, Sb = S[k], S[(k + 1) % 3]
+        a2 = d * d + h2
+        wa = ta + Sa if ta >= 0.0 else a2 / (Sa - ta)
+        wb = tb + Sb if tb >= 0.0 else a2 / (Sb - tb)
+        q_odd, q_even = math.log(wb / wa), L
+        D[0] += d * q_odd
+        D[1] += d * L
+        pa_odd, pb_odd, pa_even, pb_even = 1.0 / Sa, 1.0 / Sb, 1.0, 1.0
+        for m in range(1, M + 1):
+            if m % 2 == 1:
+                pa_odd *= Sa * Sa
+                pb_odd *= Sb * Sb
+                q_odd = (tb * pb_odd - ta * pa_odd + m * a2 * q_odd) / (m + 1)
+                D[m + 1] += d * q_odd
+            else:
+                pa_even *= Sa * Sa
+                pb_even *= Sb * Sb
+                q_even = (tb * pb_even - ta * pa_even + m * a2 * q_even) / (m + 1)
+                D[m + 1] += d * q_even
+    total = omega / h
+    p_odd, p_even = -omega / h, 0.0
+    coef = 1.0
+    for n in range(1, N + 1):
+        coef *= sigma / n
+        if n < 2:
+            continue
+        m = n - 3
+        if m % 2 == 0:
+            p_even = D[m + 1] + h2 * p_even
+            term = (1 - n) * coef * p_even / (m + 2)
+        else:
+            p_odd = D[m + 1] + h2 * p_odd
+            term = (1 - n) * coef * p_odd / (m + 2)
+        total += term if n % 2 == 0 else -term
+    return total
+
+
 # fmt: off
 @_jit
 def form_factor(triangles, tri_index, points, point_index, normals, offset, z, sigma, scale, tol, clearance,
-                degenerate_ratio, decay_cutoff, growth, margin, out):
+                degenerate_ratio, decay_cutoff, growth, margin, series_max_u, series_max_terms, out):
 # fmt: on
     """``form_factor.form_factor`` (``_pole_integrals``) for pairs i of
     triangle ``triangles[tri_index[i]]`` and receiver ``points[point_index[i]]``
@@ -414,6 +480,8 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     R = np.empty(3)
     t1 = np.empty(3)
     I = np.empty(6)
+    S_v = np.empty(3)
+    D_s = np.empty(series_max_terms)
     for i in range(tri_index.shape[0]):
         t, o = tri_index[i], point_index[i]
         x0, x1, x2 = points[o, 0], points[o, 1], points[o, 2]
@@ -466,12 +534,14 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
             h = max(abs(h_true), clearance * zp)
             inside = True
             rho2 = np.inf
+            far2 = 0.0
             for k in range(3):
                 R[k] = R0[k] + RN[k] * c
                 t1[k] = T0[k] + TN[k] * c
                 inside = inside and R[k] >= 0.0
                 tn = min(max(t1[k], 0.0), t1[k] + Lk[k])
                 rho2 = min(rho2, R[k] * R[k] + tn * tn)
+                far2 = max(far2, R[k] * R[k] + t1[k] * t1[k])
             if inside:
                 rho2 = 0.0
             s_near = math.sqrt(rho2 + h * h)
@@ -491,6 +561,12 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                     total += TRIANGLE_W[q] * _pole_term(math.sqrt(s2), zp, sg)
                 I[p] = area * total
                 continue
+            s_far = math.sqrt(far2 + h * h)
+            if sg * s_far <= series_max_u:
+                value = _series(R, t1, Lk, h, sg, s_far, area, tol, series_max_terms, S_v, D_s)
+                if value == value:
+                    I[p] = zp * value
+                    continue
             if inside:
                 tol_e = tol
             else:

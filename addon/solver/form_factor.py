@@ -31,6 +31,25 @@ edge terms cancels between near and far edges, so there the untransformed form
 ``t = |R| sinh(u)`` is used ("outside form"; analytic for ``|Im u| < pi/2``).
 Triangles far from the pole compared with their size use a 7-point cubature
 rule, and degenerate ones a point sample (their area is zero or nearly so).
+
+Where the kernel's decay across the triangle is mild (``u = sigma s_far``
+at most ``_SERIES_MAX_U``, ``s_far`` the pole's distance to the farthest
+vertex), the pole is integrated in closed form instead ("series form", the
+common case of near links, three times faster): with
+``(1 + x) e^{-x} = sum_n a_n x^n``, ``a_n = (-1)^n (1 - n) / n!``,
+
+    I = z sum_n a_n sigma^n I_{n-3},   I_m = integral over A of s^m dA,
+
+and each ``I_m`` is exact. ``I_{-3} = Omega / h``, the solid angle by Van
+Oosterom and Strackee's formula (one ``atan2``). For ``m >= -1``, the same
+edge decomposition (``r dr = s ds``) gives ``I_m = P_m / (m + 2)`` with
+``P_m = D_m + h^2 P_{m-2}``, ``P_{-3} = -Omega / h``, ``P_{-2} = 0``, and
+``D_m = sum over edges of R (Q_m(t2) - Q_m(t1))`` for ``Q_m = integral of
+S^m dt``, ``S^2 = R^2 + h^2 + t^2``: ``Q_{-1} = asinh(t / a)``, ``Q_0 = t``,
+``Q_m = (t S^m + m a^2 Q_{m-2}) / (m + 1)``, ``a^2 = R^2 + h^2``. The series
+stops at the first ``N`` whose tail bound (twice its next term, times
+``area h / (s_far^3 Omega)``, the part of ``I_{-3}`` that ``s_far`` bounds)
+is below the tolerance times the smallest kernel factor ``(1 + u) e^{-u}``.
 """
 
 import numpy as np
@@ -60,6 +79,10 @@ _GROWTH = 1.0
 # Triangles whose doubled area is below this times the squared longest edge
 # have no usable normal: they are point-sampled (their area is ~0 anyway).
 _DEGENERATE = 1e-12
+# The series form's reach: the largest decay across the triangle, and the
+# most terms (beyond, the edge quadrature).
+_SERIES_MAX_U = 8.0
+_SERIES_MAX_TERMS = 30
 # Chunk of pairs handled at once: bounds temporaries to a few MB and lets the
 # threads share work (numpy releases the GIL inside each ufunc).
 _CHUNK = 8192
@@ -152,7 +175,8 @@ def compiled_form_factor(triangles, tri_index, points, point_index, normals, mat
     offset, z, sigma = pole_offsets(material)
     return compiled.form_factor(
         triangles, tri_index, points, point_index, normals, offset, z, sigma, material.alpha_prime / (4.0 * np.pi),
-        float(tolerance), POLE_CLEARANCE, _DEGENERATE, _DECAY_CUTOFF, _GROWTH, _STRIP_MARGIN, out,
+        float(tolerance), POLE_CLEARANCE, _DEGENERATE, _DECAY_CUTOFF, _GROWTH, _STRIP_MARGIN, _SERIES_MAX_U,
+        _SERIES_MAX_TERMS, out,
     )  # fmt: skip
 
 
@@ -214,12 +238,19 @@ def _pole_integrals(tri, x, N, offset, z, sigma, tol):
     with np.errstate(divide="ignore", invalid="ignore"):
         spread = 2.0 * np.minimum(np.pi, diam / np.sqrt(rho2)) * s_near**2 / np.where(deg, 1.0, area)
     tol_e = tol / np.where(inside | deg, 1.0, 1.0 + spread)
+    I = np.zeros(K)
+    # Series form where the decay across the triangle is mild and its terms few.
+    s_far = np.sqrt(np.max(R * R + t1 * t1, axis=0) + h * h)
+    series = ~deg & ~far & (sg * s_far <= _SERIES_MAX_U)
+    k = np.flatnonzero(series)
+    if k.size:
+        I[k], ok = _series_form(R[:, k], t1[:, k], t2[:, k] - t1[:, k], h[k], zz[k], sg[k], area[k], s_far[k], tol)
+        series[k[~ok]] = False
     # G form where d' is inside or within a pole height of the triangle and
     # the constant e^{-sigma h}/h it subtracts is not much larger than the result.
-    g_form = ~deg & ~far & (inside | ((rho2 <= h * h) & (sg * (s_near - h) <= 3.0)))
-    outside = ~deg & ~far & ~g_form
+    g_form = ~deg & ~far & ~series & (inside | ((rho2 <= h * h) & (sg * (s_near - h) <= 3.0)))
+    outside = ~deg & ~far & ~series & ~g_form
 
-    I = np.zeros(K)
     k = np.flatnonzero(deg)
     if k.size:
         r, p = k // P, k % P
@@ -483,6 +514,71 @@ def _g_integrand(v, S, h, sigma, q0):
     delta += 2.0 * h
     f /= delta
     return f
+
+
+def _series_terms(u, weight, tol):
+    """Terms N (k,) the series form needs for decay ``u`` (k,) and tail
+    weight ``weight`` (k,) (module docstring), ``_SERIES_MAX_TERMS + 1``
+    where more would be needed. The terms fall at least twofold from
+    ``n >= 2u`` on, so the tail is at most twice its first term."""
+    N = np.full(u.shape, _SERIES_MAX_TERMS + 1)
+    bound = tol * (1.0 + u) * np.exp(-u) / np.maximum(weight, 1e-300)
+    term = u * u / 2.0  # |a_n| u^n at n = 2
+    for n in range(3, _SERIES_MAX_TERMS + 2):
+        term = term * u * (n - 1) / (n * (n - 2))
+        met = (N > _SERIES_MAX_TERMS) & (n >= 2.0 * u) & (2.0 * term <= bound)
+        N[met] = n - 1
+    return N
+
+
+def _series_form(R, t1, L, h, z, sigma, area, s_far, tol):
+    """Poles where the kernel's decay across the triangle is mild: the
+    series form (module docstring). R, t1, L (edge lengths) (3, k) per edge;
+    h, z, sigma, area, s_far (k,). Returns the integrals (k,) and whether
+    the series met ``tol`` within ``_SERIES_MAX_TERMS`` terms (k,) bool
+    (where not, the values are not to be used)."""
+    h2 = h * h
+    S = np.sqrt(R * R + t1 * t1 + h2)  # pole to each edge's first vertex
+    S_end = np.roll(S, -1, axis=0)
+    dots = 0.5 * (S * S + S_end * S_end - L * L)  # a_k . a_{k+1}
+    omega = 2.0 * np.arctan2(2.0 * area * h, S[0] * S[1] * S[2] + dots[0] * S[2] + dots[1] * S[0] + dots[2] * S[1])
+    N = _series_terms(sigma * s_far, area * h / (s_far**3 * np.maximum(omega, 1e-300)), tol)
+    ok = N <= _SERIES_MAX_TERMS
+    out = np.zeros(h.shape)
+    if not ok.any():
+        return out, ok
+    if not ok.all():
+        R, t1, L, S, S_end, h, h2, z, sigma, omega, N = (
+            a[..., ok] for a in (R, t1, L, S, S_end, h, h2, z, sigma, omega, N)
+        )
+    M = int(N.max()) - 3
+    t2 = t1 + L
+    a2 = R * R + h2
+    # asinh(t2 / a) - asinh(t1 / a) as the log of a ratio, free of cancellation for t < 0.
+    w1 = np.where(t1 >= 0, t1 + S, a2 / (S - np.minimum(t1, 0.0)))
+    w2 = np.where(t2 >= 0, t2 + S_end, a2 / (S_end - np.minimum(t2, 0.0)))
+    q = [np.log(w2 / w1), L]  # Q_{-1}, Q_0 differences per edge
+    D = [np.sum(R * q[0], axis=0), np.sum(R * L, axis=0)]  # D_{-1}, D_0
+    power1, power2 = [1.0 / S, np.ones_like(S)], [1.0 / S_end, np.ones_like(S)]
+    for m in range(1, M + 1):
+        j = m % 2 == 0
+        power1[j] = power1[j] * S * S
+        power2[j] = power2[j] * S_end * S_end
+        q[j] = (t2 * power2[j] - t1 * power1[j] + m * a2 * q[j]) / (m + 1)
+        D.append(np.sum(R * q[j], axis=0))
+    total = omega / h
+    P = [-omega / h, np.zeros_like(h)]  # P_{-3}, P_{-2}: the odd and even chains
+    coef = np.ones_like(sigma)  # sigma^n / n!
+    for n in range(1, M + 4):
+        coef = coef * sigma / n
+        if n < 2:
+            continue
+        m = n - 3
+        P[m % 2 == 0] = D[m + 1] + h2 * P[m % 2 == 0]
+        term = (1 - n) * coef * P[m % 2 == 0] / (m + 2)
+        total = total + np.where(n <= N, term if n % 2 == 0 else -term, 0.0)
+    out[ok] = z * total
+    return out, ok
 
 
 def _g_form(R, t1, t2, h, z, sigma, diam, tol):

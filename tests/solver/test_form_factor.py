@@ -1,3 +1,4 @@
+import importlib
 import itertools
 
 import numpy as np
@@ -5,10 +6,12 @@ import pytest
 
 from addon.solver import PRESETS, Material, form_factor, form_factor_reference
 from addon.solver.form_factor import (
+    _SERIES_MAX_U,
     form_factor_midpoint,
     form_factor_monte_carlo,
     form_factor_point,
 )
+from addon.solver.io_mesh import sphere
 
 from .configs import near_field, relative_error, solid_angle
 
@@ -177,6 +180,38 @@ def test_no_decay_material_matches_the_solid_angle():
             m.alpha_prime[c] / (4 * np.pi) * (solid_angle(tri, x - m.z_r[c] * n) + solid_angle(tri, x + m.z_v[c] * n))
         )
         assert relative_error(F[:, c], expected).max() < 1e-5
+
+
+def _adjacent_pairs(v, f):
+    """Each face with every face sharing a vertex with it, itself included
+    (a fine mesh's near links): triangles, receiver centroids and normals."""
+    pairs = np.array([(a, b) for a in range(len(f)) for b in range(len(f)) if np.intersect1d(f[a], f[b]).size])
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return tri[pairs[:, 1]], tri[pairs[:, 0]].mean(axis=1), n[pairs[:, 0]]
+
+
+@pytest.mark.parametrize("name", ["marble", "skin1", "apple"])
+def test_series_form_on_adjacent_triangles_matches_converged_cubature(name, monkeypatch):
+    """The series form (module docstring) takes the poles of a fine mesh's
+    adjacent triangles (0.8 mm; marble, skin, apple): within the tolerance of
+    adaptive cubature converged to 1e-11, at the solver's near-field
+    tolerance and the default, as the edge quadrature it replaces."""
+    m = Material.preset(name)
+    v, f = sphere(2, 3.0)  # 128 triangles, edges about 0.8 mm
+    tri, x, N = _adjacent_pairs(v, f)
+    ref = form_factor_reference(tri, x, N, m, rel_tol=1e-11)
+    reach = np.linalg.norm(tri - x[:, None], axis=2).max(axis=1)[:, None] + m.z_v  # bounds s_far per channel
+    assert np.all(m.sigma_tr * reach <= _SERIES_MAX_U)  # every pole may take the series
+    for tol in (1e-3, 1e-5):
+        series = form_factor(tri, x, N, m, tolerance=tol)
+        assert relative_error(series, ref).max() <= tol, relative_error(series, ref).max()
+    # The package's ``form_factor`` is the function; the module by its name.
+    monkeypatch.setattr(importlib.import_module("addon.solver.form_factor"), "_SERIES_MAX_U", -1.0)
+    quadrature = form_factor(tri, x, N, m, tolerance=1e-5)
+    assert relative_error(quadrature, ref).max() <= 1e-5
+    assert not np.array_equal(series, quadrature)  # the switch took effect
 
 
 def test_float32_input_gives_the_float64_answer():
