@@ -647,22 +647,24 @@ def round_counts(r, e, bad_e, bad_r, is_leaf, radius, child_ptr, first, last, co
 
 # fmt: off
 @_jit
-def round_write(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, first, last, at, far_r,
-                far_e, far_c, near_r, near_e, next_r, next_e):
+def round_write(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, first, last, at, far, far_c,
+                near, next_r, next_e):
 # fmt: on
     """One round of ``links.refine`` after the oracle's test, for candidates
-    [first, last), written from offsets ``at`` (3,) (``round_counts``): the
-    accepted links (receivers, emitters, cubature), the leaf pairs that
-    become near links, and the next round's candidates (``_opens_emitter``)."""
+    [first, last), written from offsets ``at`` (3,) (``round_counts``, plus
+    where the round's far and near links start in ``far`` (k, 2) and
+    ``near`` (j, 2)): the accepted links (and their cubature), the leaf pairs
+    that become near links, and the next round's candidates
+    (``_opens_emitter``)."""
     a, b, c = at[0], at[1], at[2]
     for i in range(first, last):
         ri, ei = r[i], e[i]
         if bad_e[i] <= 1.0 and bad_r[i] <= 1.0:
-            far_r[a], far_e[a], far_c[a] = ri, ei, cubature[i]
+            far[a, 0], far[a, 1], far_c[a] = ri, ei, cubature[i]
             a += 1
             continue
         if is_leaf[ri] and is_leaf[ei]:
-            near_r[b], near_e[b] = ri, ei
+            near[b, 0], near[b, 1] = ri, ei
             b += 1
             continue
         if _opens_emitter(ri, ei, bad_e[i], bad_r[i], is_leaf, radius):
@@ -675,25 +677,38 @@ def round_write(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, childr
                 c += 1
 
 
-def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, counts):
+def _room(buffers, rows):
+    """Resize ``buffers`` (arrays that own their data, sharing a first axis)
+    in place to ``rows`` rows, keeping what they hold: ``realloc``, which
+    for large arrays remaps pages rather than copying them."""
+    for buf in buffers:
+        buf.resize((rows, *buf.shape[1:]), refcheck=False)
+
+
+def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, counts, links):
     """``round_write`` over all candidates of a round, shared between
     threads, from the ``round_counts`` of each ``CHUNK`` of them (``counts``
-    (chunks, 3)): far (receivers, emitters, cubature), near (receivers,
-    emitters) and the next round's (receivers, emitters)."""
+    (chunks, 3)): far (receivers, emitters, cubature) and near (receivers,
+    emitters) links appended to ``links`` = (far (k, 2), cubature (k,), near
+    (j, 2)), arrays that own their data (grown in place), and the next
+    round's (receivers, emitters) returned."""
     k = r.shape[0]
     at = np.cumsum(counts, axis=0) - counts
     n_far, n_near, n_next = counts.sum(axis=0)
-    far_r, far_e, far_c = np.empty(n_far, np.int64), np.empty(n_far, np.int64), np.empty(n_far, np.bool_)
-    near_r, near_e = np.empty(n_near, np.int64), np.empty(n_near, np.int64)
+    far, far_c, near = links
+    used_far, used_near = far.shape[0], near.shape[0]
+    _room([far, far_c], used_far + n_far)
+    _room([near], used_near + n_near)
+    at[:, 0] += used_far
+    at[:, 1] += used_near
     next_r, next_e = np.empty(n_next, np.int64), np.empty(n_next, np.int64)
     args = (r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children)
-    out = (far_r, far_e, far_c, near_r, near_e, next_r, next_e)
 
     def part(lo, hi):
-        round_write(*args, lo, hi, at[lo // CHUNK], *out)
+        round_write(*args, lo, hi, at[lo // CHUNK], far, far_c, near, next_r, next_e)
 
     parallel_map(part, k)
-    return far_r, far_e, far_c, near_r, near_e, next_r, next_e
+    return next_r, next_e
 
 
 @_jit

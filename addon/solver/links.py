@@ -269,18 +269,17 @@ def refine(tree, geom, material, oracle, start=None):
     r_cand, e_cand = (np.array([tree.root]), np.array([tree.root])) if start is None else start
     far, cub, near = [np.zeros((0, 2), dtype=np.int64)], [np.zeros(0, dtype=bool)], [np.zeros((0, 2), dtype=np.int64)]
     tested = 0
+    if compiled.ENABLED:
+        # Rounds append to arrays grown in place: joining per-round arrays
+        # took a quarter of the refinement at 32K (50 MB copied to fresh pages).
+        links = (np.empty((0, 2), np.int64), np.empty(0, bool), np.empty((0, 2), np.int64))
     while r_cand.size:
         tested += r_cand.size
         if compiled.ENABLED:
             args = (is_leaf, geom.radius, tree.child_ptr, tree.children)
             counts = np.zeros((-(-r_cand.size // compiled.CHUNK), 3), np.int64)
             bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle, (args, counts))
-            far_r, far_e, far_c, near_r, near_e, r_cand, e_cand = compiled.refine_round(
-                r_cand, e_cand, bad_e, bad_r, cubature, *args, counts
-            )
-            far.append(np.stack([far_r, far_e], axis=1))
-            cub.append(far_c)
-            near.append(np.stack([near_r, near_e], axis=1))
+            r_cand, e_cand = compiled.refine_round(r_cand, e_cand, bad_e, bad_r, cubature, *args, counts, links)
             continue
         bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
@@ -300,6 +299,8 @@ def refine(tree, geom, material, oracle, start=None):
         r2, e2 = _open(tree, nchild, r[~open_e], e[~open_e], side="receiver")
         r_cand = np.concatenate([r1, r2])
         e_cand = np.concatenate([e1, e2])
+    if compiled.ENABLED:
+        return *links, tested
     return np.concatenate(far), np.concatenate(cub), np.concatenate(near), tested
 
 
