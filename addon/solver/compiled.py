@@ -3,8 +3,8 @@ numba can be imported: the oracle's test and the refinement rounds, far and
 near coefficients, the gather, the push-down, node geometry, and for the
 incremental mode the staleness, the turn of kept gradients, the history's
 bookkeeping, the merge of link parts and the budget's priority; and the
-lights' face frames, point and spot lights and shadow maps (rasterizer and
-lookups). One link (or node, or face) at a time in a loop.
+lights' face frames, point and spot lights and shadow maps (projection,
+rasterizer and lookups). One link (or node, or face) at a time in a loop.
 
 Each kernel computes what its numpy counterpart computes, named in its
 docstring; the numpy code stays the reference and the fallback (a Blender
@@ -1110,6 +1110,28 @@ def rasterize_depth(x, y, q, corners, res, perspective, buf, first, last):
             if depth < buf[k]:
                 buf[k] = depth
     return buf
+
+
+@_jit
+def project_perspective(vertices, eye, R, tan_half, near, res, x, y, q, behind, first, last):
+    """``irradiance._perspective_visibility``'s projection of vertices
+    [first, last) into a map looking from ``eye`` (3,) along ``R[2]`` (rows
+    right, up, forward): texel coordinates ``x``, ``y`` and ``q`` = 1 / depth
+    (float32), depths clamped to ``near``; ``behind[0]`` counts the vertices
+    not beyond ``near``."""
+    half = 0.5 * res
+    count = 0
+    for i in range(first, last):
+        p0, p1, p2 = vertices[i, 0] - eye[0], vertices[i, 1] - eye[1], vertices[i, 2] - eye[2]
+        rx = R[0, 0] * p0 + R[0, 1] * p1 + R[0, 2] * p2
+        ry = R[1, 0] * p0 + R[1, 1] * p1 + R[1, 2] * p2
+        rz = R[2, 0] * p0 + R[2, 1] * p1 + R[2, 2] * p2
+        if not rz > near:
+            count += 1
+            rz = near
+        scale = half / (tan_half * rz)
+        x[i], y[i], q[i] = rx * scale + half, ry * scale + half, 1.0 / rz
+    behind[0] += count
 
 
 # fmt: off

@@ -514,13 +514,24 @@ def visibility_directional(points, normals, vertices, faces, direction, resoluti
     return _lookup(depth_map, uv, pv[:, 2], _slack(texel, cos_theta))
 
 
-def _perspective_visibility(points, normals, rel_vertices, faces, R, tan_half, resolution, near):
-    """Visibility (m,) of points (m, 3) seen from the origin of ``rel_vertices``
-    (positions relative to the light) through one perspective shadow map
-    looking along ``R[2]`` with half-width ``tan_half`` (tangent of the half
-    angle). Triangles crossing the near plane are left out."""
-    x, y, z = np.ascontiguousarray((rel_vertices @ R.T).T)
-    corners = np.ascontiguousarray(faces.T)
+def _perspective_visibility(points, normals, vertices, corners, position, R, tan_half, resolution, near):
+    """Visibility (m,) of points (m, 3), given relative to the light at
+    ``position`` (3,), through one perspective shadow map of the triangles
+    ``vertices[corners.T]`` (``corners`` (3, T)) looking along ``R[2]`` with
+    half-width ``tan_half`` (tangent of the half angle). Triangles crossing
+    the near plane are left out."""
+    if compiled.ENABLED:
+        n = len(vertices)
+        x, y, q = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
+        behind = np.zeros(1, np.int64)
+        args = (vertices, position, R, tan_half, near, resolution, x, y, q, behind)
+        compiled.parallel_map(lambda lo, hi: compiled.project_perspective(*args, lo, hi), n)
+        if behind[0]:
+            z = (vertices - position) @ R[2]
+            corners = np.ascontiguousarray(corners[:, np.all(np.take(z, corners) > near, axis=0)])
+        depth_map = _rasterize_depth(x, y, q, corners, resolution, True)
+        return _compiled_visibility(points, normals, R, depth_map, True, tan_half=tan_half, near=near)
+    x, y, z = np.ascontiguousarray(((vertices - position) @ R.T).T)
     keep = np.all(np.take(z, corners) > near, axis=0)
     if not keep.all():
         corners = np.ascontiguousarray(corners[:, keep])
@@ -528,8 +539,6 @@ def _perspective_visibility(points, normals, rel_vertices, faces, R, tan_half, r
     depth_map = _rasterize_depth(
         x * scale + 0.5 * resolution, y * scale + 0.5 * resolution, 1.0 / np.maximum(z, near), corners, resolution, True
     )
-    if compiled.ENABLED:
-        return _compiled_visibility(points, normals, R, depth_map, True, tan_half=tan_half, near=near)
     rel = points @ R.T
     d = np.linalg.norm(rel, axis=1)
     texel = 2.0 * tan_half * d / resolution  # world width of a texel at the point
@@ -550,16 +559,17 @@ def visibility_point(points, normals, vertices, faces, position, resolution=DEFA
     around the mesh's bounding sphere when the light is outside it, else a
     cube (one map per face with receivers)."""
     position = np.asarray(position, dtype=np.float64)
-    rel_v = vertices - position
+    vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+    corners = np.ascontiguousarray(faces.T)
     lo, hi = bounds(vertices)
     centre = 0.5 * (lo + hi) - position
     radius = 0.5 * float(np.linalg.norm(hi - lo))
     dist = float(np.linalg.norm(centre))
     near = 1e-6 * max(radius, 1e-12)
+    mesh = (vertices, corners, position)
     if dist > 1.05 * radius:
         tan_half = 1.02 * radius / np.sqrt(dist**2 - radius**2)
-        R = _frame(centre)
-        return _perspective_visibility(points - position, normals, rel_v, faces, R, tan_half, resolution, near)
+        return _perspective_visibility(points - position, normals, *mesh, _frame(centre), tan_half, resolution, near)
     rel = points - position
     axis = np.argmax(np.abs(rel), axis=1)
     sign = np.take_along_axis(rel, axis[:, None], axis=1)[:, 0] < 0
@@ -568,7 +578,7 @@ def visibility_point(points, normals, vertices, faces, position, resolution=DEFA
     for f in np.unique(cube_face):
         mine = np.flatnonzero(cube_face == f)
         R = _frame(_CUBE_FORWARD[f])
-        vis[mine] = _perspective_visibility(rel[mine], normals[mine], rel_v, faces, R, 1.0, resolution, near)
+        vis[mine] = _perspective_visibility(rel[mine], normals[mine], *mesh, R, 1.0, resolution, near)
     return vis
 
 

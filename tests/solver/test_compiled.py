@@ -281,8 +281,8 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     from pathlib import Path
 
     used = ["link_badness", "round_counts", "round_write", "arrange", "far_coefficients", "form_factor", "gather",
-            "push_down", "staleness", "turn_gradients", "face_frames", "point_scale", "rasterize_depth",
-            "shadow_visibility"]  # fmt: skip
+            "push_down", "staleness", "turn_gradients", "face_frames", "point_scale", "project_perspective",
+            "rasterize_depth", "shadow_visibility"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
