@@ -41,8 +41,11 @@ def gather(recv, emit, rows, E_channels, out, starts=None):
         return out
     if compiled.ENABLED:
         if starts is None:
-            # Unsorted links: each thread adds into its own copy of ``out``.
-            share = -(-recv.size // (os.cpu_count() or 1))
+            # Unsorted links: each thread adds into its own copy of ``out``,
+            # when there are links enough to pay for the copies (a relink's
+            # part, small beside the nodes, is summed on one thread).
+            threads = (os.cpu_count() or 1) if recv.size >= 2 * out.shape[0] else 1
+            share = -(-recv.size // threads)
             outs = [out] + [np.zeros_like(out) for _ in range(1, -(-recv.size // share))]
             none = np.zeros(0, np.int64)
 
