@@ -243,7 +243,7 @@ def concatenate(parts):
     )
 
 
-def refine(tree, geom, material, oracle, start=None):
+def refine(tree, geom, material, oracle, start=None, consume=None):
     """Link set by level-synchronous refinement from (root, root), or from
     the candidate links ``start`` (receivers (k,), emitters (k,)).
 
@@ -251,6 +251,9 @@ def refine(tree, geom, material, oracle, start=None):
     the larger of the receiver and the emitter that is over budget and not a
     leaf, and the children form the next round. Links whose nodes
     overlap (self links) always open; leaf pairs that fail become near links.
+    With ``consume``, each round's links go to ``consume(far, cubature,
+    near)`` instead, and none are returned (the on-the-fly mode keeps no more
+    than a round's).
 
     Returns
     -------
@@ -280,6 +283,9 @@ def refine(tree, geom, material, oracle, start=None):
             counts = np.zeros((-(-r_cand.size // compiled.CHUNK), 3), np.int64)
             bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle, (args, counts))
             r_cand, e_cand = compiled.refine_round(r_cand, e_cand, bad_e, bad_r, cubature, *args, counts, links)
+            if consume is not None:
+                consume(*links)
+                links = (np.empty((0, 2), np.int64), np.empty(0, bool), np.empty((0, 2), np.int64))
             continue
         bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
@@ -288,6 +294,8 @@ def refine(tree, geom, material, oracle, start=None):
         far.append(np.stack([r_cand[ok], e_cand[ok]], axis=1))
         cub.append(cubature[ok])
         near.append(np.stack([r_cand[both], e_cand[both]], axis=1))
+        if consume is not None:
+            consume(far.pop(), cub.pop(), near.pop())
         go = ~ok & ~both
         r, e = r_cand[go], e_cand[go]
         # Open the larger node (as in hierarchical radiosity), of those that

@@ -231,7 +231,7 @@ class SubsurfaceSolver:
     def _refine(self):
         t = time.perf_counter()
         far, cubature, near, tested = lk.refine(self.tree, self.geom, self.material, self.oracle)
-        links = lk.arrange(self.tree.n_leaves, far, cubature, near, by_receiver=self.mode != "on-the-fly")
+        links = lk.arrange(self.tree.n_leaves, far, cubature, near, by_receiver=True)
         return links, tested, time.perf_counter() - t
 
     def _stats(self, parts, tested, seconds_refine, seconds, recomputed, new_links):
@@ -251,9 +251,10 @@ class SubsurfaceSolver:
         )
 
     def _link(self):
-        """Refine and compute every coefficient, from scratch; the history of
-        geometries starts again with the current one (none on the fly)."""
-        self._history = None if self.mode == "on-the-fly" else lk.History(self.geom, self._corners(), _HISTORY_ROWS)
+        """Render and incremental modes: refine and compute every coefficient,
+        from scratch; the history of geometries starts again with the current
+        one."""
+        self._history = lk.History(self.geom, self._corners(), _HISTORY_ROWS)
         self._deferred, self._scores = 0, None
         links, tested, t_refine = self._refine()
         seconds = self._coefficients(links)
@@ -468,20 +469,24 @@ class SubsurfaceSolver:
         E_leaf = E if self.subdivision is None or per_leaf else np.repeat(E, 4**self.levels, axis=0)
         E_node = pull_up(self.tree, self.geom, E_leaf)
         parts = self._links
-        if self.mode == "on-the-fly" or parts is None or (self._moved and self.mode == "render"):
-            parts = self._link()
-        elif self._moved or self._deferred:
-            parts = self._relink(parts, E_node)
+        if self.mode == "on-the-fly":
+            B, t_gather = self._stream(E_node, per_leaf)
+        else:
+            if parts is None or (self._moved and self.mode == "render"):
+                parts = self._link()
+            elif self._moved or self._deferred:
+                parts = self._relink(parts, E_node)
+            self._links = parts
+            t = time.perf_counter()
+            B = self._evaluate(parts, E_node, per_leaf)
+            t_gather = time.perf_counter() - t
         self._moved = False
-        self._links = None if self.mode == "on-the-fly" else parts
-        t1 = time.perf_counter()
-        B = self._evaluate(parts, E_node, per_leaf)
         t2 = time.perf_counter()
         self.stats.update(
             self._link_stats,
             seconds_geometry=self._geometry_seconds,
-            seconds_links=t1 - t0,
-            seconds_gather=t2 - t1,
+            seconds_links=t2 - t0 - t_gather,
+            seconds_gather=t_gather,
             seconds=t2 - t0,
             links_per_face=self._link_stats["links"] / len(self.faces),
             deferred=self._deferred,
@@ -497,27 +502,72 @@ class SubsurfaceSolver:
         self._geometry_seconds = 0.0
         return B
 
+    def _stream(self, E_node, per_leaf):
+        """On the fly: B from refinement rounds whose links get their
+        coefficients and are gathered as each round ends, then dropped, so
+        that no more than a round's links exist at once (``_evaluate``'s
+        result for ``_link``'s links, in a fraction of the memory). Returns B
+        and the seconds spent gathering."""
+        self._history, self._deferred, self._scores = None, 0, None
+        sums = self._sums(E_node)
+        counts = {"links": 0, "near": 0}
+        seconds = np.zeros(3)  # far, near, gather
+
+        def consume(far, cubature, near):
+            links = lk.arrange(self.tree.n_leaves, far, cubature, near, by_receiver=False)
+            seconds[:2] += self._coefficients(links)
+            t = time.perf_counter()
+            self._gather(links, sums)
+            seconds[2] += time.perf_counter() - t
+            counts["links"] += links.count
+            counts["near"] += near.shape[0]
+
+        t = time.perf_counter()
+        *_, tested = lk.refine(self.tree, self.geom, self.material, self.oracle, consume=consume)
+        t_refine = time.perf_counter() - t - float(seconds.sum())
+        k, near = counts["links"], counts["near"]
+        self._link_stats = dict(
+            tested=tested, far_links=k - near, near_links=near, links=k, parts=1, recomputed=k, new_links=k,
+            seconds_refine=t_refine, seconds_far=float(seconds[0]), seconds_near=float(seconds[1]),
+        )  # fmt: skip
+        return self._finish(sums, per_leaf), float(seconds[2])
+
+    def _sums(self, E_node):
+        """What the gathers add into, from ``E_node`` (n, 3), the irradiance
+        pulled up to every node (``pull_up``): the sums at cluster receivers
+        (n, 7, 3; all 7 coefficients) and at leaves (L, 1, 3; the value
+        only), the irradiance per channel in the coefficients' precision (a
+        mixed product is twice as slow), scaled to at most 1 so that none
+        overflows or underflows it, and that scale."""
+        peak = float(E_node.max(initial=0.0)) or 1.0
+        E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
+        return np.zeros((self.tree.n_nodes, 7, 3)), np.zeros((self.tree.n_leaves, 1, 3)), E_channels, peak
+
+    def _gather(self, links, sums):
+        """Add the transport of ``links`` to ``sums`` (``_sums``)."""
+        acc, leaf, E_channels, _ = sums
+        starts = self._gather_starts(links)
+        kc = int(links.bounds[2])
+        for run in range(len(lk.RUNS)):
+            lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
+            if run < 2:
+                rows, out = links.cluster_coef[:, :, lo:hi], acc
+            else:
+                rows, out = links.leaf_coef[None, :, lo - kc : hi - kc], leaf
+            gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out, starts[run])
+
     def _evaluate(self, parts, E_node, per_leaf=False):
         """B per input face (or per leaf) from ``E_node`` (n, 3), the
         irradiance pulled up to every node (``pull_up``)."""
-        n, L = self.tree.n_nodes, self.tree.n_leaves
-        # In the coefficients' precision (a mixed product is twice as slow),
-        # scaled to at most 1 so that no irradiance overflows or underflows it.
-        peak = float(E_node.max(initial=0.0)) or 1.0
-        E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
-        # Cluster receivers take all 7 coefficients; leaves the value only.
-        acc = np.zeros((n, 7, 3))
-        leaf = np.zeros((L, 1, 3))
+        sums = self._sums(E_node)
         for links in parts:
-            starts = self._gather_starts(links)
-            kc = int(links.bounds[2])
-            for run in range(len(lk.RUNS)):
-                lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
-                if run < 2:
-                    rows, out = links.cluster_coef[:, :, lo:hi], acc
-                else:
-                    rows, out = links.leaf_coef[None, :, lo - kc : hi - kc], leaf
-                gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out, starts[run])
+            self._gather(links, sums)
+        return self._finish(sums, per_leaf)
+
+    def _finish(self, sums, per_leaf):
+        """B per input face (or per leaf) from the gathered ``sums``: pushed
+        down to the leaves, degenerate faces given their neighbours' average."""
+        acc, leaf, _, peak = sums
         B_leaf = peak * (push_down(self.tree, self.geom, acc, self._leaf_normal) + leaf[:, 0])
         self._B_leaf = B_leaf
         if per_leaf:

@@ -1,9 +1,10 @@
 import itertools
+import tracemalloc
 
 import numpy as np
 import pytest
 
-from addon.solver import MODES, Material, SubsurfaceSolver, brute_force_radiosity
+from addon.solver import MODES, Material, SubsurfaceSolver, brute_force_radiosity, compiled
 from addon.solver.io_mesh import read_mesh
 from addon.solver.subsurface import _MAX_PARTS
 
@@ -69,6 +70,35 @@ def test_modes_agree_and_incremental_equals_from_scratch():
         # A new solver builds its tree on the bent mesh: the same answer within the tolerance.
         fresh = SubsurfaceSolver(w, f, m).face_radiosity(E)
         assert np.max(np.abs(B["on-the-fly"] - fresh) / fresh) < 0.02
+
+
+@pytest.mark.skipif(
+    not compiled.ENABLED,
+    reason="the numpy code's per-block temporaries (tens of MB on any mesh) outweigh this small mesh's links",
+)
+def test_on_the_fly_never_holds_the_whole_link_set():
+    """On the fly, each refinement round's links are computed, gathered and
+    dropped (``SubsurfaceSolver._stream``): a solve's peak memory stays below
+    what render mode keeps for the same links (measured 0.7 of it, against
+    1.4 when the on-the-fly solve made the whole set first), with the same
+    answer."""
+    v, f = ball(4)
+    m = Material.preset("marble")
+    E = sun(v, f)
+    render = SubsurfaceSolver(v, f, m, mode="render")
+    expected = render.face_radiosity(E)
+    kept = sum(a.nbytes for p in render._links for a in (p.recv, p.emit, p.cluster_coef, p.leaf_coef))
+    s = SubsurfaceSolver(v, f, m, mode="on-the-fly")
+    s.face_radiosity(E)
+    tracemalloc.start()
+    try:
+        B = s.face_radiosity(E)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 0.85 * kept, (peak, kept)
+    assert s.stats["links"] == render.stats["links"] and s.stats["near_links"] == render.stats["near_links"]
+    np.testing.assert_allclose(B, expected, rtol=1e-5)
 
 
 def test_incremental_recomputes_only_what_moved_and_respects_a_budget():
