@@ -24,7 +24,7 @@ def pull_up(tree, geom, E):
     return np.divide(total, geom.area[:, None], out=np.zeros_like(total), where=geom.area[:, None] > 0)
 
 
-def gather(recv, emit, rows, E_channels, out, starts=None):
+def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
     """Add to ``out`` (n, c, 3) the sum over links of ``coefficient *
     E[emit]`` at each receiver node.
 
@@ -35,7 +35,10 @@ def gather(recv, emit, rows, E_channels, out, starts=None):
     indexing rows of an (n, 3) array), of the dtype of ``rows``.
     ``starts`` (g,): where each receiver's run begins if the links are
     sorted by receiver, to sum runs with ``reduceat``; else one bincount per
-    row.
+    row. ``spare``: with the compiled kernels and unsorted links, arrays like
+    ``out`` for the other threads to add into, which the caller sums into
+    ``out`` once all its gathers are done (the on-the-fly mode gathers
+    round by round).
     """
     if recv.size == 0:
         return out
@@ -44,17 +47,21 @@ def gather(recv, emit, rows, E_channels, out, starts=None):
             # Unsorted links: each thread adds into its own copy of ``out``,
             # when there are links enough to pay for the copies (a relink's
             # part, small beside the nodes, is summed on one thread).
-            threads = (os.cpu_count() or 1) if recv.size >= 2 * out.shape[0] else 1
+            if spare is not None:
+                threads = 1 + len(spare) if recv.size >= compiled.CHUNK else 1
+            else:
+                threads = (os.cpu_count() or 1) if recv.size >= 2 * out.shape[0] else 1
             share = -(-recv.size // threads)
-            outs = [out] + [np.zeros_like(out) for _ in range(1, -(-recv.size // share))]
+            outs = [out] + (spare if spare is not None else [np.zeros_like(out) for _ in range(1, threads)])
             none = np.zeros(0, np.int64)
 
             def piece(lo, hi):
                 compiled.gather(recv[lo:hi], emit[lo:hi], rows[:, :, lo:hi], E_channels, outs[lo // share], none)
 
             compiled.parallel_map(piece, recv.size, share)
-            for other in outs[1:]:
-                out += other
+            if spare is None:
+                for other in outs[1:threads]:
+                    out += other
             return out
         # Threads take whole receivers, so that none adds to another's rows.
         cut = np.unique(np.r_[np.searchsorted(starts, np.arange(0, recv.size, compiled.CHUNK)), starts.size])

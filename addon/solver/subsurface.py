@@ -9,6 +9,7 @@ deforms, in the evaluation modes of section 5.5:
 4. evaluation: pull up E, gather over links, push down, average at vertices.
 """
 
+import os
 import threading
 import time
 
@@ -509,7 +510,7 @@ class SubsurfaceSolver:
         result for ``_link``'s links, in a fraction of the memory). Returns B
         and the seconds spent gathering."""
         self._history, self._deferred, self._scores = None, 0, None
-        sums = self._sums(E_node)
+        sums = self._sums(E_node, spare=True)
         counts = {"links": 0, "near": 0}
         seconds = np.zeros(3)  # far, near, gather
 
@@ -532,16 +533,21 @@ class SubsurfaceSolver:
         )  # fmt: skip
         return self._finish(sums, per_leaf), float(seconds[2])
 
-    def _sums(self, E_node):
+    def _sums(self, E_node, spare=False):
         """What the gathers add into, from ``E_node`` (n, 3), the irradiance
         pulled up to every node (``pull_up``): the sums at cluster receivers
         (n, 7, 3; all 7 coefficients) and at leaves (L, 1, 3; the value
-        only), the irradiance per channel in the coefficients' precision (a
-        mixed product is twice as slow), scaled to at most 1 so that none
-        overflows or underflows it, and that scale."""
+        only), with ``spare`` a copy of each per extra thread (the compiled
+        gather of unsorted links; ``_finish`` adds them up), the irradiance
+        per channel in the coefficients' precision (a mixed product is twice
+        as slow), scaled to at most 1 so that none overflows or underflows
+        it, and that scale."""
         peak = float(E_node.max(initial=0.0)) or 1.0
         E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
-        return np.zeros((self.tree.n_nodes, 7, 3)), np.zeros((self.tree.n_leaves, 1, 3)), E_channels, peak
+        threads = (os.cpu_count() or 1) if spare and compiled.ENABLED else 1
+        acc = [np.zeros((self.tree.n_nodes, 7, 3)) for _ in range(threads)]
+        leaf = [np.zeros((self.tree.n_leaves, 1, 3)) for _ in range(threads)]
+        return acc, leaf, E_channels, peak
 
     def _gather(self, links, sums):
         """Add the transport of ``links`` to ``sums`` (``_sums``)."""
@@ -554,7 +560,8 @@ class SubsurfaceSolver:
                 rows, out = links.cluster_coef[:, :, lo:hi], acc
             else:
                 rows, out = links.leaf_coef[None, :, lo - kc : hi - kc], leaf
-            gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out, starts[run])
+            spare = out[1:] if len(out) > 1 and starts[run] is None else None
+            gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out[0], starts[run], spare)
 
     def _evaluate(self, parts, E_node, per_leaf=False):
         """B per input face (or per leaf) from ``E_node`` (n, 3), the
@@ -567,7 +574,8 @@ class SubsurfaceSolver:
     def _finish(self, sums, per_leaf):
         """B per input face (or per leaf) from the gathered ``sums``: pushed
         down to the leaves, degenerate faces given their neighbours' average."""
-        acc, leaf, _, peak = sums
+        acc, leaf = (sum(copies[1:], copies[0]) for copies in sums[:2])
+        peak = sums[3]
         B_leaf = peak * (push_down(self.tree, self.geom, acc, self._leaf_normal) + leaf[:, 0])
         self._B_leaf = B_leaf
         if per_leaf:
