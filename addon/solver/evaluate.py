@@ -60,7 +60,7 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
 
             compiled.parallel_map(piece, recv.size, share)
             if spare is None:
-                for other in outs[1:threads]:
+                for other in outs[1:]:
                     out += other
             return out
         # Threads take whole receivers, so that none adds to another's rows.

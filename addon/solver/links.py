@@ -275,7 +275,7 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
     if compiled.ENABLED:
         # Rounds append to arrays grown in place: joining per-round arrays
         # took a quarter of the refinement at 32K (50 MB copied to fresh pages).
-        links = (np.empty((0, 2), np.int64), np.empty(0, bool), np.empty((0, 2), np.int64))
+        links = _no_links()
     while r_cand.size:
         tested += r_cand.size
         if compiled.ENABLED:
@@ -285,7 +285,7 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
             r_cand, e_cand = compiled.refine_round(r_cand, e_cand, bad_e, bad_r, cubature, *args, counts, links)
             if consume is not None:
                 consume(*links)
-                links = (np.empty((0, 2), np.int64), np.empty(0, bool), np.empty((0, 2), np.int64))
+                links = _no_links()
             continue
         bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
@@ -310,6 +310,12 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
     if compiled.ENABLED:
         return *links, tested
     return np.concatenate(far), np.concatenate(cub), np.concatenate(near), tested
+
+
+def _no_links():
+    """Empty far (k, 2), cubature (k,) and near (j, 2) arrays that own their
+    data (``compiled.refine_round`` grows them in place)."""
+    return np.empty((0, 2), np.int64), np.empty(0, bool), np.empty((0, 2), np.int64)
 
 
 def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
