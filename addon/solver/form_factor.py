@@ -35,7 +35,7 @@ rule, and degenerate ones a point sample (their area is zero or nearly so).
 Where the kernel's decay across the triangle is mild (``u = sigma s_far``
 at most ``_SERIES_MAX_U``, ``s_far`` the pole's distance to the farthest
 vertex), the pole is integrated in closed form instead ("series form", the
-common case of near links, three times faster): with
+common case of near links, two to three times faster for marble): with
 ``(1 + x) e^{-x} = sum_n a_n x^n``, ``a_n = (-1)^n (1 - n) / n!``,
 
     I = z sum_n a_n sigma^n I_{n-3},   I_m = integral over A of s^m dA,
