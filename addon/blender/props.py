@@ -128,7 +128,7 @@ class WaxworkObjectSettings(bpy.types.PropertyGroup):
     )
     tolerance: FloatProperty(
         name="Tolerance",
-        description="Quality: the solver's target relative error (smaller is slower and more accurate)",
+        description="Quality: smaller is slower and more accurate (objects of a few centimetres need about 0.02)",
         default=DEFAULT_TOLERANCE,
         min=1e-5,
         max=0.5,
