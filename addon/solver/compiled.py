@@ -64,10 +64,24 @@ def _pool():
         return _POOL
 
 
-def parallel_map(func, n, chunk=CHUNK):
-    """``func(start, stop)`` over [0, n) in chunks, on all cores (numpy's
-    ufuncs and these kernels release the GIL). ``func`` must not call
-    ``parallel_map`` itself (the pool's threads would wait on each other)."""
+def piece_size(n, chunk=CHUNK):
+    """Items per call of ``parallel_map`` over ``n`` by default: at most
+    ``chunk``, and as many pieces as a multiple of the threads, all of one
+    size (with fixed ``chunk`` pieces, 40K items ran as 32K and 8K, and one
+    thread did four fifths of the work; below ``chunk`` nothing was shared)."""
+    threads = os.cpu_count() or 1
+    if threads <= 1 or n <= chunk // 16:
+        return max(n, 1)
+    pieces = -(-max(-(-n // chunk), threads) // threads) * threads
+    return -(-n // pieces)
+
+
+def parallel_map(func, n, chunk=None):
+    """``func(start, stop)`` over [0, n) in pieces of ``chunk`` items (by
+    default ``piece_size(n)``), on all cores (numpy's ufuncs and these
+    kernels release the GIL). ``func`` must not call ``parallel_map``
+    itself (the pool's threads would wait on each other)."""
+    chunk = piece_size(n) if chunk is None else chunk
     bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
     if len(bounds) <= 1 or (os.cpu_count() or 1) <= 1:
         for b in bounds:
@@ -685,10 +699,10 @@ def _room(buffers, rows):
         buf.resize((rows, *buf.shape[1:]), refcheck=False)
 
 
-def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, counts, links):
+def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, counts, size, links):
     """``round_write`` over all candidates of a round, shared between
-    threads, from the ``round_counts`` of each ``CHUNK`` of them (``counts``
-    (chunks, 3)): far (receivers, emitters, cubature) and near (receivers,
+    threads, from the ``round_counts`` of each ``size`` of them (``counts``
+    (pieces, 3)): far (receivers, emitters, cubature) and near (receivers,
     emitters) links appended to ``links`` = (far (k, 2), cubature (k,), near
     (j, 2)), arrays that own their data (grown in place), and the next
     round's (receivers, emitters) returned."""
@@ -705,9 +719,9 @@ def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, child
     args = (r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children)
 
     def part(lo, hi):
-        round_write(*args, lo, hi, at[lo // CHUNK], far, far_c, near, next_r, next_e)
+        round_write(*args, lo, hi, at[lo // size], far, far_c, near, next_r, next_e)
 
-    parallel_map(part, k)
+    parallel_map(part, k, size)
     return next_r, next_e
 
 
@@ -1118,7 +1132,7 @@ def project_perspective(vertices, eye, R, tan_half, near, res, x, y, q, behind, 
     [first, last) into a map looking from ``eye`` (3,) along ``R[2]`` (rows
     right, up, forward): texel coordinates ``x``, ``y`` and ``q`` = 1 / depth
     (float32), depths clamped to ``near``; ``behind[0]`` counts the vertices
-    not beyond ``near``."""
+    not beyond ``near`` (each piece of a parallel call its own)."""
     half = 0.5 * res
     count = 0
     for i in range(first, last):

@@ -48,7 +48,7 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
             # when there are links enough to pay for the copies (a relink's
             # part, small beside the nodes, is summed on one thread).
             if spare is not None:
-                threads = 1 + len(spare) if recv.size >= compiled.CHUNK else 1
+                threads = 1 + len(spare) if recv.size >= compiled.CHUNK // 8 else 1
             else:
                 threads = (os.cpu_count() or 1) if recv.size >= 2 * out.shape[0] else 1
             share = -(-recv.size // threads)

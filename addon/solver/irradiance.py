@@ -523,10 +523,12 @@ def _perspective_visibility(points, normals, vertices, corners, position, R, tan
     if compiled.ENABLED:
         n = len(vertices)
         x, y, q = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
-        behind = np.zeros(1, np.int64)
-        args = (vertices, position, R, tan_half, near, resolution, x, y, q, behind)
-        compiled.parallel_map(lambda lo, hi: compiled.project_perspective(*args, lo, hi), n)
-        if behind[0]:
+        # A count per piece: threads adding to one would lose counts.
+        size = compiled.piece_size(n)
+        behind = np.zeros(-(-n // size), np.int64)
+        args = (vertices, position, R, tan_half, near, resolution, x, y, q)
+        compiled.parallel_map(lambda lo, hi: compiled.project_perspective(*args, behind[lo // size :], lo, hi), n, size)
+        if behind.any():
             z = (vertices - position) @ R[2]
             corners = np.ascontiguousarray(corners[:, np.all(np.take(z, corners) > near, axis=0)])
         depth_map = _rasterize_depth(x, y, q, corners, resolution, True)

@@ -280,9 +280,11 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
         tested += r_cand.size
         if compiled.ENABLED:
             args = (is_leaf, geom.radius, tree.child_ptr, tree.children)
-            counts = np.zeros((-(-r_cand.size // compiled.CHUNK), 3), np.int64)
-            bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle, (args, counts))
-            r_cand, e_cand = compiled.refine_round(r_cand, e_cand, bad_e, bad_r, cubature, *args, counts, links)
+            size = compiled.piece_size(r_cand.size)
+            counts = np.zeros((-(-r_cand.size // size), 3), np.int64)
+            rounds = (args, counts, size)
+            bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle, rounds)
+            r_cand, e_cand = compiled.refine_round(r_cand, e_cand, bad_e, bad_r, cubature, *args, counts, size, links)
             if consume is not None:
                 consume(*links)
                 links = _no_links()
@@ -322,16 +324,17 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
     """``_link_badness`` in blocks small enough for the temporaries to stay
     in cache, in single precision: the oracle compares estimates with
     budgets, which need no more (and it runs twice as fast). With the
-    compiled kernels, ``round_counts`` (tree arrays, counts) also has each
-    block count its refinement round (``compiled.round_counts``) while its
-    links are in cache."""
+    compiled kernels, ``round_counts`` (tree arrays, counts, piece size)
+    also has each block count its refinement round (``compiled.round_counts``)
+    while its links are in cache."""
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
     geom = oracle_geometry(geom, oracle)
 
+    (leaf, radius, child_ptr, _), counts, size = round_counts or ((None,) * 4, None, None)
+
     def count(lo, hi):
-        (leaf, radius, child_ptr, _), counts = round_counts
-        compiled.round_counts(r, e, bad_e, bad_r, leaf, radius, child_ptr, lo, hi, counts[lo // compiled.CHUNK])
+        compiled.round_counts(r, e, bad_e, bad_r, leaf, radius, child_ptr, lo, hi, counts[lo // size])
 
     if compiled.ENABLED and isinstance(oracle, Oracle):
         m = material
@@ -348,7 +351,7 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
             if round_counts is not None:
                 count(lo, hi)
 
-        compiled.parallel_map(part, k)
+        compiled.parallel_map(part, k, size)
         return bad_e, bad_r, cubature
 
     def block(lo, hi):
@@ -356,7 +359,7 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
 
     _for_blocks(block, k, _BLOCK)
     if round_counts is not None:
-        compiled.parallel_map(count, k)
+        compiled.parallel_map(count, k, size)
     return bad_e, bad_r, cubature
 
 
