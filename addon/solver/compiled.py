@@ -106,13 +106,29 @@ def _pole_term(s, z, sigma):
     return z * (1.0 + ss) * math.exp(-ss) / (s * s * s)
 
 
+# Single-precision literals for ``link_badness``: a float64 literal would turn
+# its arithmetic to double precision, half as fast for square roots,
+# divisions and exponentials.
+_F = np.float32
+_ZERO, _ONE, _TWO, _THREE, _SIX, _TINY_SEP, _CAP = _F(0.0), _F(1.0), _F(2.0), _F(3.0), _F(6.0), _F(1e-9), _F(1e5)
+_TENTH, _FIFTH, _F720, _TINY = _F(0.1), _F(0.2), _F(720.0), _F(1e-30)
+
+
+@_jit
+def _pole_term32(s, z, sigma):
+    """``_pole_term`` in single precision."""
+    ss = sigma * s
+    return z * (_ONE + ss) * math.exp(-ss) / (s * s * s)
+
+
 # fmt: off
 @_jit
 def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z_r, z_v, sigma, transport_scale,
                  absolute, relative, emitter_scale, receiver_scale, bad_e, bad_r, cubature):
 # fmt: on
     """``links._link_badness`` for the default oracle, into ``bad_e``,
-    ``bad_r`` (k,) and ``cubature`` (k,) bool. ``transport_scale`` (3,) is
+    ``bad_r`` (k,) and ``cubature`` (k,) bool, in single precision as the
+    numpy code (every float argument float32). ``transport_scale`` (3,) is
     ``alpha'/(4 pi)``; ``absolute`` (3,) the oracle's absolute budget per
     channel (``absolute * R_d total``).
 
@@ -132,43 +148,43 @@ def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z
         leaf_r = is_leaf[a]
         reach = r_e if leaf_r else radius[a] + r_e
         if leaf_r:
-            r_r = 0.0
+            r_r = _ZERO
         else:
             r_r = max(radius[a], zv_max * normal_spread[a])
         leaf_e = is_leaf[b]
         A = area[b]
-        be, br, cub, overlap = 0.0, 0.0, False, False
+        be, br, cub, overlap = _ZERO, _ZERO, False, False
         for c in range(3):
             zr, zv, sg = z_r[c], z_v[c], sigma[c]
-            near_r = math.sqrt(max(ww + 2.0 * zr * wN + zr * zr, 0.0)) - reach
-            near_v = math.sqrt(max(ww - 2.0 * zv * wN + zv * zv, 0.0)) - reach
+            near_r = math.sqrt(max(ww + _TWO * zr * wN + zr * zr, _ZERO)) - reach
+            near_v = math.sqrt(max(ww - _TWO * zv * wN + zv * zv, _ZERO)) - reach
             sep = min(near_r, near_v)
-            if not sep > 1e-9:
+            if not sep > _TINY_SEP:
                 overlap = True
                 break
-            kappa = 3.0 / sep + sg
-            q_e = min(r_e * kappa, 1e5)
-            q_r = min(r_r * kappa, 1e5)
-            eta = min(r_e / sep, 1e5)
-            err_point = emitter_scale * q_e * q_e * q_e / 6.0
+            kappa = _THREE / sep + sg
+            q_e = min(r_e * kappa, _CAP)
+            q_r = min(r_r * kappa, _CAP)
+            eta = min(r_e / sep, _CAP)
+            err_point = emitter_scale * q_e * q_e * q_e / _SIX
             eta3 = eta * eta * eta
-            sr = min(sg * r_e, 1e5)
+            sr = min(sg * r_e, _CAP)
             sr3 = sr * sr * sr
-            err_cub = 0.1 * eta3 * eta3 + sr3 * sr3 / 720.0
+            err_cub = _TENTH * eta3 * eta3 + sr3 * sr3 / _F720
             err_e = min(err_point, err_cub) if leaf_e else err_point
-            err_r = receiver_scale * q_r * q_r / 2.0
+            err_r = receiver_scale * q_r * q_r / _TWO
             # The transport (two exponentials) can only raise the budget
             # above ``relative``: a channel that passes without it needs none.
             budget = relative
             if err_e > relative or err_r > relative or (leaf_e and err_point > relative):
                 transport = A * transport_scale[c] * (
-                    _pole_term(max(near_r, zr), zr, sg) + _pole_term(max(near_v, zv), zv, sg)
+                    _pole_term32(max(near_r, zr), zr, sg) + _pole_term32(max(near_v, zv), zv, sg)
                 )
-                budget = max(relative, absolute[c] / max(transport, 1e-30))
+                budget = max(relative, absolute[c] / max(transport, _TINY))
             be = max(be, err_e / budget)
-            br = max(br, max(err_r / budget, 0.2 * q_r))
+            br = max(br, max(err_r / budget, _FIFTH * q_r))
             cub = cub or (leaf_e and err_point > budget)
-            if be > 1.0 and br > 1.0:
+            if be > _ONE and br > _ONE:
                 break  # fails on both sides whatever the other channels say
         if overlap:
             bad_e[i], bad_r[i], cubature[i] = np.inf, np.inf, False

@@ -340,13 +340,13 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
         m = material
         # The material's derived arrays once per call, not once per block.
         transport, budget = m.alpha_prime / (4.0 * np.pi), oracle.absolute * m.total_diffuse_reflectance
-        constants = (m.z_r, m.z_v, m.sigma_tr, transport, budget)
+        constants = tuple(np.asarray(x, np.float32) for x in (m.z_r, m.z_v, m.sigma_tr, transport, budget))
+        scalars = tuple(np.float32(x) for x in (oracle.relative, oracle.emitter_scale, oracle.receiver_scale))
 
         def part(lo, hi):
             compiled.link_badness(
                 geom.centroid, geom.normal, geom.radius, geom.area, geom.normal_spread, is_leaf, r[lo:hi], e[lo:hi],
-                *constants, oracle.relative, oracle.emitter_scale, oracle.receiver_scale, bad_e[lo:hi], bad_r[lo:hi],
-                cubature[lo:hi],
+                *constants, *scalars, bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi],
             )  # fmt: skip
             if round_counts is not None:
                 count(lo, hi)
