@@ -3,6 +3,8 @@ code they stand in for, on the same inputs. The numpy code is itself tested
 against independent references in the other modules (and the whole solver
 suite runs on it too, in the bpy 4.2 environment, which has no numba)."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -390,3 +392,24 @@ def test_turned_gradients_match(monkeypatch):
     assert np.array_equal(bad_a, bad_b)
     assert not np.allclose(coef_a, links.cluster_coef)
     np.testing.assert_allclose(coef_a, coef_b, rtol=1e-5, atol=1e-6 * np.abs(coef_b).max())
+
+
+@pytest.mark.parametrize("threads", [1, 2, 4])
+def test_parallel_pieces_are_equal_and_a_multiple_of_the_threads(monkeypatch, threads):
+    """Every thread gets the same share (fixed 32K pieces split 40K items as
+    32K and 8K), no piece is over the chunk, small calls stay whole, and
+    ``parallel_map`` covers [0, n) once with those pieces."""
+    monkeypatch.setattr(compiled.os, "cpu_count", lambda: threads)
+    for n in (2_000, 5_000, 40_000, 70_000, 1_000_003):
+        size = compiled.piece_size(n)
+        pieces = -(-n // size)
+        if threads == 1 or n <= compiled.CHUNK // 16:
+            assert pieces == 1, (n, size)
+            continue
+        assert size <= compiled.CHUNK and pieces % threads == 0, (n, size)
+        assert n - (pieces - 1) * size >= 0.99 * size, (n, size)  # the last piece is as big as the others
+        calls = []
+        compiled.parallel_map(lambda lo, hi, calls=calls: calls.append((lo, hi)), n)
+        calls.sort()
+        assert len(calls) == pieces and calls[0][0] == 0 and calls[-1][1] == n
+        assert all(a[1] == b[0] for a, b in itertools.pairwise(calls))
