@@ -16,6 +16,7 @@ the interface responsive and callers can share a kernel's links between
 threads (``parallel_map``).
 """
 
+import collections
 import math
 import os
 import threading
@@ -79,16 +80,48 @@ def piece_size(n, chunk=CHUNK):
 def parallel_map(func, n, chunk=None):
     """``func(start, stop)`` over [0, n) in pieces of ``chunk`` items (by
     default ``piece_size(n)``), on all cores (numpy's ufuncs and these
-    kernels release the GIL). ``func`` must not call ``parallel_map``
-    itself (the pool's threads would wait on each other)."""
+    kernels release the GIL).
+
+    The calling thread takes pieces too, and waits only for pieces that a
+    pool thread has begun: a pool thread took 0.6-3 ms to start here, longer
+    than many a whole call (half of 63K face frames: 0.35 ms), so pieces
+    handed to the pool alone ran one after the other. (So ``func`` may call
+    ``parallel_map`` too: no caller waits for a thread that is busy.)"""
     chunk = piece_size(n) if chunk is None else chunk
     bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
-    if len(bounds) <= 1 or (os.cpu_count() or 1) <= 1:
+    threads = os.cpu_count() or 1
+    if len(bounds) <= 1 or threads <= 1:
         for b in bounds:
             func(*b)
         return
-    for _ in _pool().map(lambda b: func(*b), bounds):
-        pass
+    todo = collections.deque(bounds)
+    left = [len(bounds)]
+    errors = []
+    lock = threading.Lock()
+    finished = threading.Event()
+
+    def drain():
+        while True:
+            try:
+                b = todo.popleft()
+            except IndexError:
+                return
+            try:
+                func(*b)
+            except BaseException as e:  # re-raised by the caller, once every piece has run
+                errors.append(e)
+            with lock:
+                left[0] -= 1
+                if left[0] == 0:
+                    finished.set()
+
+    pool = _pool()
+    for _ in range(min(threads, len(bounds)) - 1):
+        pool.submit(drain)
+    drain()
+    finished.wait()
+    if errors:
+        raise errors[0]
 
 
 def _jit(fn):
@@ -1092,17 +1125,32 @@ def point_scale(points, normals, position, radius2, soft, spot, direction, cos_h
                 scale *= u * u * (3.0 - 2.0 * u)
             elif not cos_axis > cos_half:
                 scale = 0.0
-        out[i] = scale * _transmittance(eta, cos_theta)
+        out[i] = scale * _transmittance(eta, cos_theta) if scale > 0.0 else 0.0
 
 
 @_jit
-def rasterize_depth(x, y, q, corners, res, perspective, buf, first, last):
+def light_sum(scales, colors, out, first, last):
+    """``irradiance.face_irradiance``'s E for faces [first, last): ``out``
+    (m, 3) the sum over lights of ``scales`` (L, m) times ``colors`` (L, 3)
+    (numpy's ``scales.T @ colors`` took 0.4-0.7 ms at 63K faces)."""
+    for i in range(first, last):
+        r = g = b = 0.0
+        for k in range(scales.shape[0]):
+            w = scales[k, i]
+            r += w * colors[k, 0]
+            g += w * colors[k, 1]
+            b += w * colors[k, 2]
+        out[i, 0], out[i, 1], out[i, 2] = r, g, b
+
+
+@_jit
+def rasterize_depth(x, y, q, faces, res, perspective, buf, first, last):
     """``irradiance._rasterize_depth`` of triangles [first, last) into
     ``buf`` (res * res,) float32, +inf where nothing covers: per triangle,
     the texels of its bounding box whose centres it covers, and the texel
     under its centroid."""
     for t in range(first, last):
-        i0, i1, i2 = corners[0, t], corners[1, t], corners[2, t]
+        i0, i1, i2 = faces[t, 0], faces[t, 1], faces[t, 2]
         x0, x1, x2 = x[i0], x[i1], x[i2]
         y0, y1, y2 = y[i0], y[i1], y[i2]
         q0, q1, q2 = q[i0], q[i1], q[i2]

@@ -337,12 +337,12 @@ def sh9_irradiance(normals, coefficients, eta=None):
     return np.maximum(E, 0.0) * hemispherical_transmittance(eta)
 
 
-def _rasterize_depth(x, y, q, corners, res, perspective):
+def _rasterize_depth(x, y, q, faces, res, perspective):
     """Minimum depth per texel (res, res) of triangles; +inf where nothing
     covers.
 
     ``x``, ``y`` (V,) are the vertices' texel coordinates (texel (i, j) has
-    its centre at (i + 0.5, j + 0.5)) and ``corners`` (3, T) the triangles'
+    its centre at (i + 0.5, j + 0.5)) and ``faces`` (T, 3) the triangles'
     vertex indices. ``q`` (V,) is the per-vertex quantity that is linear in
     screen space: the depth itself for an orthographic map, 1 / depth for a
     perspective one (``perspective=True``, exact for planar triangles). Each
@@ -356,16 +356,17 @@ def _rasterize_depth(x, y, q, corners, res, perspective):
     x, y, q = (np.asarray(a, dtype=np.float32) for a in (x, y, q))
     if compiled.ENABLED:
         # A map per thread over its share of the triangles, then the nearest.
-        corners = np.asarray(corners, np.int64)
-        T = corners.shape[1]
+        faces = np.ascontiguousarray(faces, np.int64)
+        T = len(faces)
         share = max(-(-T // (os.cpu_count() or 1)), 1)
         bufs = np.full((max(-(-T // share), 1), res * res), np.inf, dtype=np.float32)
 
         def part(lo, hi):
-            compiled.rasterize_depth(x, y, q, corners, res, perspective, bufs[lo // share], lo, hi)
+            compiled.rasterize_depth(x, y, q, faces, res, perspective, bufs[lo // share], lo, hi)
 
         compiled.parallel_map(part, T, share)
         return (bufs[0] if len(bufs) == 1 else bufs.min(axis=0)).reshape(res, res)
+    corners = np.ascontiguousarray(np.asarray(faces).T)
     x0, x1, x2 = np.take(x, corners)
     y0, y1, y2 = np.take(y, corners)
     q0, q1, q2 = np.take(q, corners)
@@ -505,7 +506,7 @@ def visibility_directional(points, normals, vertices, faces, direction, resoluti
     origin = 0.5 * (lo + hi) - 0.5 * extent
     columns = np.ascontiguousarray(view.T)
     x, y = (columns[0] - origin[0]) / texel, (columns[1] - origin[1]) / texel
-    depth_map = _rasterize_depth(x, y, columns[2], np.ascontiguousarray(faces.T), resolution, perspective=False)
+    depth_map = _rasterize_depth(x, y, columns[2], faces, resolution, perspective=False)
     if compiled.ENABLED:
         return _compiled_visibility(points, normals, R, depth_map, False, origin=origin, texel=texel)
     pv = (points + NORMAL_OFFSET * texel * normals) @ R.T
@@ -514,10 +515,10 @@ def visibility_directional(points, normals, vertices, faces, direction, resoluti
     return _lookup(depth_map, uv, pv[:, 2], _slack(texel, cos_theta))
 
 
-def _perspective_visibility(points, normals, vertices, corners, position, R, tan_half, resolution, near):
+def _perspective_visibility(points, normals, vertices, faces, position, R, tan_half, resolution, near):
     """Visibility (m,) of points (m, 3), given relative to the light at
     ``position`` (3,), through one perspective shadow map of the triangles
-    ``vertices[corners.T]`` (``corners`` (3, T)) looking along ``R[2]`` with
+    ``vertices[faces]`` (``faces`` (T, 3)) looking along ``R[2]`` with
     half-width ``tan_half`` (tangent of the half angle). Triangles crossing
     the near plane are left out."""
     if compiled.ENABLED:
@@ -530,16 +531,16 @@ def _perspective_visibility(points, normals, vertices, corners, position, R, tan
         compiled.parallel_map(lambda lo, hi: compiled.project_perspective(*args, behind[lo // size :], lo, hi), n, size)
         if behind.any():
             z = (vertices - position) @ R[2]
-            corners = np.ascontiguousarray(corners[:, np.all(np.take(z, corners) > near, axis=0)])
-        depth_map = _rasterize_depth(x, y, q, corners, resolution, True)
+            faces = faces[np.all(np.take(z, faces) > near, axis=1)]
+        depth_map = _rasterize_depth(x, y, q, faces, resolution, True)
         return _compiled_visibility(points, normals, R, depth_map, True, tan_half=tan_half, near=near)
     x, y, z = np.ascontiguousarray(((vertices - position) @ R.T).T)
-    keep = np.all(np.take(z, corners) > near, axis=0)
+    keep = np.all(np.take(z, faces) > near, axis=1)
     if not keep.all():
-        corners = np.ascontiguousarray(corners[:, keep])
+        faces = faces[keep]
     scale = (0.5 * resolution) / (tan_half * np.maximum(z, near))
     depth_map = _rasterize_depth(
-        x * scale + 0.5 * resolution, y * scale + 0.5 * resolution, 1.0 / np.maximum(z, near), corners, resolution, True
+        x * scale + 0.5 * resolution, y * scale + 0.5 * resolution, 1.0 / np.maximum(z, near), faces, resolution, True
     )
     rel = points @ R.T
     d = np.linalg.norm(rel, axis=1)
@@ -562,13 +563,13 @@ def visibility_point(points, normals, vertices, faces, position, resolution=DEFA
     cube (one map per face with receivers)."""
     position = np.asarray(position, dtype=np.float64)
     vertices = np.ascontiguousarray(vertices, dtype=np.float64)
-    corners = np.ascontiguousarray(faces.T)
+    faces = np.ascontiguousarray(faces)
     lo, hi = bounds(vertices)
     centre = 0.5 * (lo + hi) - position
     radius = 0.5 * float(np.linalg.norm(hi - lo))
     dist = float(np.linalg.norm(centre))
     near = 1e-6 * max(radius, 1e-12)
-    mesh = (vertices, corners, position)
+    mesh = (vertices, faces, position)
     if dist > 1.05 * radius:
         tan_half = 1.02 * radius / np.sqrt(dist**2 - radius**2)
         return _perspective_visibility(points - position, normals, *mesh, _frame(centre), tan_half, resolution, near)
@@ -661,8 +662,12 @@ def face_irradiance(vertices, faces, lights, environment=None, eta=None, shadow_
                 else:
                     v = visibility_point(p[lit], n[lit], vertices, faces, light.position, shadow_resolution)
                 scale[lit] *= v
-    colors = np.array([light.color for light in lights]).reshape(-1, 3)
-    E_live = scales.T @ colors
+    colors = np.array([light.color for light in lights], dtype=np.float64).reshape(-1, 3)
+    if compiled.ENABLED:
+        E_live = np.empty((len(p), 3))
+        compiled.parallel_map(lambda lo, hi: compiled.light_sum(scales, colors, E_live, lo, hi), len(p))
+    else:
+        E_live = scales.T @ colors
     if environment is not None:
         env = np.asarray(environment, dtype=np.float64)
         if env.shape == (3,):

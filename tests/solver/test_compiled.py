@@ -4,6 +4,7 @@ against independent references in the other modules (and the whole solver
 suite runs on it too, in the bpy 4.2 environment, which has no numba)."""
 
 import itertools
+import threading
 
 import numpy as np
 import pytest
@@ -265,9 +266,9 @@ def test_shadow_map_rasterizer_matches(monkeypatch, perspective):
     res, V, T = 64, 600, 400
     x, y = rng.uniform(-8, 72, V), rng.uniform(-8, 72, V)
     q = rng.uniform(1.0, 5.0, V)
-    corners = rng.integers(0, V, (3, T))
-    corners[:, : T // 2] = np.arange(3 * (T // 2)).reshape(3, -1) % V  # some small, neighbouring ones
-    a, b = both(monkeypatch, _rasterize_depth, x, y, q, corners, res, perspective)
+    faces = rng.integers(0, V, (3, T))
+    faces[:, : T // 2] = np.arange(3 * (T // 2)).reshape(3, -1) % V  # some small, neighbouring ones
+    a, b = both(monkeypatch, _rasterize_depth, x, y, q, faces.T, res, perspective)
     covered = np.isfinite(b)
     assert covered.mean() > 0.5
     assert np.array_equal(np.isfinite(a), covered)
@@ -284,7 +285,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
 
     used = ["link_badness", "round_counts", "round_write", "arrange", "far_coefficients", "form_factor", "gather",
             "push_down", "staleness", "turn_gradients", "face_frames", "point_scale", "project_perspective",
-            "rasterize_depth", "shadow_visibility"]  # fmt: skip
+            "rasterize_depth", "shadow_visibility", "light_sum"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
@@ -413,3 +414,39 @@ def test_parallel_pieces_are_equal_and_a_multiple_of_the_threads(monkeypatch, th
         calls.sort()
         assert len(calls) == pieces and calls[0][0] == 0 and calls[-1][1] == n
         assert all(a[1] == b[0] for a, b in itertools.pairwise(calls))
+
+
+def test_parallel_map_does_not_wait_for_busy_pool_threads():
+    """The caller takes pieces itself and waits only for pieces a pool thread
+    began: with every pool thread held up, a call still covers [0, n) (when
+    the pool alone ran the pieces, this call waited for the held threads)."""
+    pool = compiled._pool()
+    release = threading.Event()
+    held = [pool.submit(release.wait, 30.0) for _ in range(pool._max_workers)]
+    try:
+        done, calls = [], []
+        caller = threading.Thread(
+            target=lambda: (compiled.parallel_map(lambda lo, hi: calls.append((lo, hi)), 10_000, 1_000), done.append(1))
+        )
+        caller.start()
+        caller.join(10.0)
+        assert done, "parallel_map waited for pool threads that never began a piece"
+        assert sorted(calls) == [(i, i + 1_000) for i in range(0, 10_000, 1_000)]
+    finally:
+        release.set()
+        for f in held:
+            f.result()
+
+
+def test_parallel_map_raises_a_piece_error_after_every_piece_ran():
+    """An exception in one piece reaches the caller; the other pieces still run."""
+    calls = []
+
+    def piece(lo, hi):
+        calls.append(lo)
+        if lo == 3_000:
+            raise ZeroDivisionError("piece 3")
+
+    with pytest.raises(ZeroDivisionError, match="piece 3"):
+        compiled.parallel_map(piece, 10_000, 1_000)
+    assert sorted(calls) == list(range(0, 10_000, 1_000))

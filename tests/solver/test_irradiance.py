@@ -285,8 +285,8 @@ def test_rasterizer_matches_a_texel_by_texel_reference(perspective):
     depth = rng.uniform(1.0, 5.0, size=(T, 3))
     q = 1.0 / depth if perspective else depth
     x, y = xy[:, :, 0].ravel(), xy[:, :, 1].ravel()
-    corners = np.arange(3 * T).reshape(T, 3).T.copy()
-    got = _rasterize_depth(x, y, q.ravel(), corners, res, perspective)
+    faces = np.arange(3 * T).reshape(T, 3)
+    got = _rasterize_depth(x, y, q.ravel(), faces, res, perspective)
     want = np.full((res, res), np.inf)
     J, I = np.meshgrid(np.arange(res) + 0.5, np.arange(res) + 0.5, indexing="ij")
     for t in range(T):
