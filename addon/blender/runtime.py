@@ -35,6 +35,8 @@ class ObjectState:
         Evaluated vertex positions in object space.
     matrix : (4, 4) float64
         ``matrix_world`` of the evaluated object.
+    stretch : (3, 3) float64 or None
+        Its polar stretch (``sync.polar_stretch``).
     solver : SubsurfaceSolver or None
     solver_key : tuple
         (mm_per_unit, tolerance, mode, hierarchy) the solver was built with.
@@ -74,6 +76,7 @@ class ObjectState:
     faces: np.ndarray | None = None
     positions: np.ndarray | None = None
     matrix: np.ndarray | None = None
+    stretch: np.ndarray | None = None
     solver: object = None
     solver_key: tuple = ()
     material: object = None

@@ -229,7 +229,8 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False, inputs_only=T
     matrix = np.array(ob_eval.matrix_world, dtype=np.float64)
     settings = ob.waxwork
     material = props.material_from_settings(settings)
-    stretch = polar_stretch(matrix)
+    transformed = state.matrix is None or not np.array_equal(matrix, state.matrix)
+    stretch = polar_stretch(matrix) if transformed else state.stretch
     extent = 0.0
     if settings.scale_mode == "OBJECT_SIZE":
         extent = props.rest_extent(mesh_io.read_positions(ob.data), stretch)
@@ -244,8 +245,7 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False, inputs_only=T
         shadow_resolution,
     )
     moved = topology_changed or not _same_positions(positions, state.positions)
-    transformed = state.matrix is None or not np.array_equal(matrix, state.matrix)
-    stretched = transformed and (state.matrix is None or not _same_stretch(stretch, polar_stretch(state.matrix)))
+    stretched = transformed and (state.stretch is None or not _same_stretch(stretch, state.stretch))
     rebuild = topology_changed or state.solver is None or solver_key != state.solver_key
     regeometry = moved or stretched
     rematerial = material != state.material
@@ -346,7 +346,17 @@ class _Job:
 
 
 # The inputs of a job that ``ObjectState`` keeps to compare the next update with.
-_RECORDED = ("counts", "corner_verts", "faces", "positions", "matrix", "solver_key", "material", "irradiance_key")
+_RECORDED = (
+    "counts",
+    "corner_verts",
+    "faces",
+    "positions",
+    "matrix",
+    "stretch",
+    "solver_key",
+    "material",
+    "irradiance_key",
+)
 
 
 def _solve(job):

@@ -6,7 +6,7 @@ import bpy
 import numpy as np
 import pytest
 
-from addon.blender import mesh_io, names, sync
+from addon.blender import mesh_io, names, props, sync
 from addon.blender.runtime import RUNTIME
 
 from . import scenes
@@ -243,6 +243,22 @@ def test_object_size_scale_sets_millimetres_per_unit():
     scenes.update()
     extent = max(ob.dimensions)
     assert RUNTIME.find(ob.session_uid).solver.mm_per_unit == pytest.approx(100.0 / extent, rel=1e-6)
+
+
+@pytest.mark.parametrize("rotated", [False, True])
+def test_rest_extent_is_the_box_of_the_stretched_positions(rotated):
+    """Scaled along the object's axes (then the box of the positions,
+    scaled) or along rotated axes: the largest side of the box of every
+    position mapped by the stretch."""
+    rng = np.random.default_rng(7)
+    positions = rng.normal(size=(500, 3)).astype(np.float32)
+    turn = np.linalg.qr(rng.normal(size=(3, 3)))[0] if rotated else np.eye(3)
+    matrix = np.eye(4)
+    matrix[:3, :3] = turn @ np.diag([2.0, 0.5, 3.0]) @ turn.T
+    stretch = sync.polar_stretch(matrix)
+    mapped = positions.astype(np.float64) @ stretch.T
+    expected = float(np.max(mapped.max(axis=0) - mapped.min(axis=0)))
+    assert props.rest_extent(positions, stretch) == pytest.approx(expected, rel=1e-9)
 
 
 def test_update_now_rebuilds_and_remove_cleans_up(two_balls):
