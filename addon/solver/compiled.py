@@ -326,20 +326,56 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
 def gather(recv, emit, rows, E_channels, out, starts):
     """``evaluate.gather``: adds to ``out`` (n, c, 3) the sum over links of
     ``rows[:, :, link] * E_channels[:, emit]``; runs of one receiver (from
-    ``starts``, or of length one if ``starts`` is empty) sum in registers."""
+    ``starts``, or of length one if ``starts`` is empty) sum in registers.
+
+    With one coefficient, a pass over the run per channel; with several
+    (cluster receivers' seven), one pass over the run into c x 3 sums: runs
+    average 22 links at 32K, too short for 21 passes (half the time, the
+    same sums in the same order)."""
     k, c = recv.shape[0], rows.shape[0]
     g = starts.shape[0]
     runs = g if g else k
+    sums = np.zeros((c, 3))
     for run in range(runs):
         lo = starts[run] if g else run
         hi = (starts[run + 1] if run + 1 < g else k) if g else run + 1
         a = recv[lo]
-        for j in range(c):
+        if c == 1:
             for ch in range(3):
                 acc = 0.0
                 for i in range(lo, hi):
-                    acc += rows[j, ch, i] * E_channels[ch, emit[i]]
-                out[a, j, ch] += acc
+                    acc += rows[0, ch, i] * E_channels[ch, emit[i]]
+                out[a, 0, ch] += acc
+            continue
+        sums[:] = 0.0
+        for i in range(lo, hi):
+            e = emit[i]
+            e0, e1, e2 = E_channels[0, e], E_channels[1, e], E_channels[2, e]
+            for j in range(c):
+                sums[j, 0] += rows[j, 0, i] * e0
+                sums[j, 1] += rows[j, 1, i] * e1
+                sums[j, 2] += rows[j, 2, i] * e2
+        for j in range(c):
+            for ch in range(3):
+                out[a, j, ch] += sums[j, ch]
+
+
+@_jit
+def pull_up(order, area, leaf_lo, leaf_hi, E, out):
+    """``evaluate.pull_up`` into ``out`` (n, 3): the same prefix sums in the
+    same order, without numpy's temporaries (4 ms of a 27 ms render at
+    32K)."""
+    L = order.shape[0]
+    cum = np.empty((L + 1, 3))
+    cum[0, :] = 0.0
+    for i in range(L):
+        a, f = area[i], order[i]
+        for ch in range(3):
+            cum[i + 1, ch] = cum[i, ch] + E[f, ch] * a
+    for node in range(out.shape[0]):
+        lo, hi, a = leaf_lo[node], leaf_hi[node], area[node]
+        for ch in range(3):
+            out[node, ch] = (cum[hi, ch] - cum[lo, ch]) / a if a > 0.0 else 0.0
 
 
 @_jit

@@ -17,6 +17,10 @@ _CHUNK = 1 << 16
 def pull_up(tree, geom, E):
     """Area-weighted average irradiance of every node (n, 3) from the per-
     triangle irradiance E (L, 3), through prefix sums over the tree order."""
+    if compiled.ENABLED:
+        out = np.empty((len(geom.area), 3))
+        compiled.pull_up(tree.order, geom.area, tree.leaf_lo, tree.leaf_hi, np.ascontiguousarray(E, np.float64), out)
+        return out
     a = geom.area[: tree.n_leaves]
     Ea = E[tree.order] * a[:, None]
     cum = np.concatenate([np.zeros((1, 3)), np.cumsum(Ea, axis=0)])

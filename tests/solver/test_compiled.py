@@ -3,6 +3,7 @@ code they stand in for, on the same inputs. The numpy code is itself tested
 against independent references in the other modules (and the whole solver
 suite runs on it too, in the bpy 4.2 environment, which has no numba)."""
 
+import dataclasses
 import itertools
 import threading
 
@@ -215,6 +216,18 @@ def test_push_down_matches(monkeypatch, scene):
     np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
 
 
+def test_pull_up_matches(monkeypatch, scene):
+    """Area-weighted averages, a node of zero area among them (0 there)."""
+    _, _, tree, g = scene
+    area = g.area.copy()
+    area[[3, tree.n_nodes - 2]] = 0.0
+    g = dataclasses.replace(g, area=area)
+    E = np.random.default_rng(5).random((tree.n_leaves, 3))
+    a, b = both(monkeypatch, lambda: pull_up(tree, g, E))
+    assert np.all(a[[3, tree.n_nodes - 2]] == 0.0)
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
 def test_staleness_matches(monkeypatch):
     """The incremental mode's staleness scores after a pose (single
     precision components in both)."""
@@ -285,7 +298,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
 
     used = ["link_badness", "round_counts", "round_write", "arrange", "far_coefficients", "form_factor", "gather",
             "push_down", "staleness", "turn_gradients", "face_frames", "point_scale", "project_perspective",
-            "rasterize_depth", "shadow_visibility", "light_sum"]  # fmt: skip
+            "rasterize_depth", "shadow_visibility", "light_sum", "pull_up"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
@@ -370,8 +383,6 @@ def test_shadow_lookups_match(monkeypatch, kind):
 def test_turned_gradients_match(monkeypatch):
     """``links.turn_gradients`` on the links of two balls, one of which then
     turns and shifts: the same gradients turned, the same links refused."""
-    import dataclasses
-
     v, f = ball(3, radius=10.0)
     v = np.concatenate([v, v + [24.0, 0.0, 0.0]])
     f = np.concatenate([f, f + len(v) // 2])
