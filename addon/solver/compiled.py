@@ -143,15 +143,27 @@ def _pole_term(s, z, sigma):
 # arithmetic to double precision, whose square roots, divisions and
 # exponentials cost more (15% more CPU for the same decisions at 32K).
 _F = np.float32
-_ZERO, _ONE, _TWO, _THREE, _SIX, _TINY_SEP, _CAP = _F(0.0), _F(1.0), _F(2.0), _F(3.0), _F(6.0), _F(1e-9), _F(1e5)
-_TENTH, _FIFTH, _F720, _TINY = _F(0.1), _F(0.2), _F(720.0), _F(1e-30)
+_ZERO, _ONE, _TWO, _THREE, _TINY_SEP, _CAP = _F(0.0), _F(1.0), _F(2.0), _F(3.0), _F(1e-9), _F(1e5)
+_TENTH, _FIFTH, _INV720, _TINY, _HALF = _F(0.1), _F(0.2), _F(1.0 / 720.0), _F(1e-30), _F(0.5)
+# ``_exp_parts``: Cody and Waite's reduction and Cephes' expf polynomial.
+_LOG2E, _LN2_HI, _LN2_LO, _EXP_MAX = _F(1.44269504088896341), _F(0.693359375), _F(-2.12194440e-4), _F(87.0)
+_EXP_P = tuple(_F(c) for c in (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2,
+                               1.6666665459e-1, 5.0000001201e-1))  # fmt: skip
+_BLOCK = 256
 
 
 @_jit
-def _pole_term32(s, z, sigma):
-    """``_pole_term`` in single precision."""
-    ss = sigma * s
-    return z * (_ONE + ss) * math.exp(-ss) / (s * s * s)
+def _exp_parts(x):
+    """``exp(-x)`` for ``x >= 0`` in single precision (within 2 ulp, and
+    ``exp(-87)`` beyond 87), as a mantissa and the bits of its power of two
+    (int32; viewed as float32, their product is the value). Plain
+    arithmetic, unlike ``math.exp``, so that loops over it vectorise."""
+    y = -min(x, _EXP_MAX)
+    k = np.floor(y * _LOG2E + _HALF)
+    t = y - k * _LN2_HI - k * _LN2_LO
+    p0, p1, p2, p3, p4, p5 = _EXP_P
+    p = (((((p0 * t + p1) * t + p2) * t + p3) * t + p4) * t + p5) * t * t + t + _ONE
+    return p, (np.int32(k) + np.int32(127)) << np.int32(23)
 
 
 # fmt: off
@@ -165,64 +177,83 @@ def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z
     ``alpha'/(4 pi)``; ``absolute`` (3,) the oracle's absolute budget per
     channel (``absolute * R_d total``).
 
-    Which values are at most 1, and ``cubature`` where both are, are the
-    numpy code's; the values themselves are bounds where that is decided
-    early (a channel within budget without its transport; a link over
-    budget on both sides), which is all its callers read."""
+    Blocks of links: their nodes' geometry is read into contiguous arrays
+    first, then each channel is one loop of plain arithmetic over the block
+    (no branch, no call: divisions by the budget become products with its
+    reciprocal and the exponentials are ``_exp_parts``), which the compiler
+    turns into 8-wide vector instructions: 26 against 59 ns a test, the same
+    decisions (docs/design.md, "Compiled kernels")."""
     zv_max = z_v.max()
-    for i in range(r.shape[0]):
-        a, b = r[i], e[i]
-        w0 = centroid[b, 0] - centroid[a, 0]
-        w1 = centroid[b, 1] - centroid[a, 1]
-        w2 = centroid[b, 2] - centroid[a, 2]
-        wN = w0 * normal[a, 0] + w1 * normal[a, 1] + w2 * normal[a, 2]
-        ww = w0 * w0 + w1 * w1 + w2 * w2
-        r_e = radius[b]
-        leaf_r = is_leaf[a]
-        reach = r_e if leaf_r else radius[a] + r_e
-        if leaf_r:
-            r_r = _ZERO
-        else:
-            r_r = max(radius[a], zv_max * normal_spread[a])
-        leaf_e = is_leaf[b]
-        A = area[b]
-        be, br, cub, overlap = _ZERO, _ZERO, False, False
+    inv_relative = _ONE / relative
+    emitter_k, receiver_k = emitter_scale / _F(6.0), receiver_scale / _TWO
+    block = np.empty((15, _BLOCK), np.float32)
+    ww, wN, r_e, reach, r_r, area_e, leaf_e = block[0], block[1], block[2], block[3], block[4], block[5], block[6]
+    be, br, cub, over, near_r, near_v, p_r, p_v = block[7], block[8], block[9], block[10], block[11], block[12], \
+        block[13], block[14]
+    bits_r, bits_v = np.empty(_BLOCK, np.int32), np.empty(_BLOCK, np.int32)
+    two_r, two_v = bits_r.view(np.float32), bits_v.view(np.float32)
+    k = r.shape[0]
+    for lo in range(0, k, _BLOCK):
+        m = min(_BLOCK, k - lo)
+        for j in range(m):
+            a, b = r[lo + j], e[lo + j]
+            w0 = centroid[b, 0] - centroid[a, 0]
+            w1 = centroid[b, 1] - centroid[a, 1]
+            w2 = centroid[b, 2] - centroid[a, 2]
+            wN[j] = w0 * normal[a, 0] + w1 * normal[a, 1] + w2 * normal[a, 2]
+            ww[j] = w0 * w0 + w1 * w1 + w2 * w2
+            x = radius[b]
+            r_e[j] = x
+            if is_leaf[a]:
+                reach[j], r_r[j] = x, _ZERO
+            else:
+                reach[j], r_r[j] = radius[a] + x, max(radius[a], zv_max * normal_spread[a])
+            leaf_e[j] = _ONE if is_leaf[b] else _ZERO
+            area_e[j] = area[b]
+            be[j], br[j], cub[j], over[j] = _ZERO, _ZERO, _ZERO, _ZERO
         for c in range(3):
             zr, zv, sg = z_r[c], z_v[c], sigma[c]
-            near_r = math.sqrt(max(ww + _TWO * zr * wN + zr * zr, _ZERO)) - reach
-            near_v = math.sqrt(max(ww - _TWO * zv * wN + zv * zv, _ZERO)) - reach
-            sep = min(near_r, near_v)
-            if not sep > _TINY_SEP:
-                overlap = True
-                break
-            kappa = _THREE / sep + sg
-            q_e = min(r_e * kappa, _CAP)
-            q_r = min(r_r * kappa, _CAP)
-            eta = min(r_e / sep, _CAP)
-            err_point = emitter_scale * q_e * q_e * q_e / _SIX
-            eta3 = eta * eta * eta
-            sr = min(sg * r_e, _CAP)
-            sr3 = sr * sr * sr
-            err_cub = _TENTH * eta3 * eta3 + sr3 * sr3 / _F720
-            err_e = min(err_point, err_cub) if leaf_e else err_point
-            err_r = receiver_scale * q_r * q_r / _TWO
-            # The transport (two exponentials) can only raise the budget
-            # above ``relative``: a channel that passes without it needs none.
-            budget = relative
-            if err_e > relative or err_r > relative or (leaf_e and err_point > relative):
-                transport = A * transport_scale[c] * (
-                    _pole_term32(max(near_r, zr), zr, sg) + _pole_term32(max(near_v, zv), zv, sg)
+            inv_absolute = _ONE / absolute[c]
+            t_r, t_v = transport_scale[c] * zr, transport_scale[c] * zv
+            for j in range(m):
+                near_r[j] = math.sqrt(max(ww[j] + _TWO * zr * wN[j] + zr * zr, _ZERO)) - reach[j]
+                near_v[j] = math.sqrt(max(ww[j] - _TWO * zv * wN[j] + zv * zv, _ZERO)) - reach[j]
+                p_r[j], bits_r[j] = _exp_parts(sg * max(near_r[j], zr))
+                p_v[j], bits_v[j] = _exp_parts(sg * max(near_v[j], zv))
+            for j in range(m):
+                sep = min(near_r[j], near_v[j])
+                touch = not sep > _TINY_SEP
+                over[j] = _ONE if touch else over[j]
+                inv_sep = _ONE / (_ONE if touch else sep)
+                kappa = _THREE * inv_sep + sg
+                x = r_e[j]
+                q_e = min(x * kappa, _CAP)
+                q_r = min(r_r[j] * kappa, _CAP)
+                eta = min(x * inv_sep, _CAP)
+                err_point = emitter_k * q_e * q_e * q_e
+                eta3 = eta * eta * eta
+                sr = min(sg * x, _CAP)
+                sr3 = sr * sr * sr
+                err_cub = _TENTH * eta3 * eta3 + sr3 * sr3 * _INV720
+                is_leaf_e = leaf_e[j] > _ZERO
+                err_e = min(err_point, err_cub) if is_leaf_e else err_point
+                err_r = receiver_k * q_r * q_r
+                # At the closest approach: the pole terms of ``_pole_term``.
+                s_r, s_v = max(near_r[j], zr), max(near_v[j], zv)
+                i_r, i_v = _ONE / s_r, _ONE / s_v
+                transport = area_e[j] * (
+                    t_r * (_ONE + sg * s_r) * (p_r[j] * two_r[j]) * (i_r * i_r * i_r)
+                    + t_v * (_ONE + sg * s_v) * (p_v[j] * two_v[j]) * (i_v * i_v * i_v)
                 )
-                budget = max(relative, absolute[c] / max(transport, _TINY))
-            be = max(be, err_e / budget)
-            br = max(br, max(err_r / budget, _FIFTH * q_r))
-            cub = cub or (leaf_e and err_point > budget)
-            if be > _ONE and br > _ONE:
-                break  # fails on both sides whatever the other channels say
-        if overlap:
-            bad_e[i], bad_r[i], cubature[i] = np.inf, np.inf, False
-        else:
-            bad_e[i], bad_r[i], cubature[i] = be, br, cub
+                inv_budget = min(inv_relative, max(transport, _TINY) * inv_absolute)
+                be[j] = max(be[j], err_e * inv_budget)
+                br[j] = max(br[j], max(err_r * inv_budget, _FIFTH * q_r))
+                cub[j] = _ONE if (is_leaf_e and err_point * inv_budget > _ONE) else cub[j]
+        for j in range(m):
+            if over[j] > _ZERO:
+                bad_e[lo + j], bad_r[lo + j], cubature[lo + j] = np.inf, np.inf, False
+            else:
+                bad_e[lo + j], bad_r[lo + j], cubature[lo + j] = be[j], br[j], cub[j] > _ZERO
 
 
 @_jit
@@ -230,6 +261,40 @@ def _quad(M, a0, a1, a2, b0, b1, b2):
     """a.M.b for a symmetric M (xx, yy, zz, xy, xz, yz)."""
     return (a0 * (M[0] * b0 + M[3] * b1 + M[4] * b2) + a1 * (M[3] * b0 + M[1] * b1 + M[5] * b2)
             + a2 * (M[4] * b0 + M[5] * b1 + M[2] * b2))
+
+
+# ``_exp64_parts``: as ``_exp_parts``, in double precision (Taylor's series
+# to degree 12 on |t| <= ln 2 / 2: within 2e-16), the power of two made by
+# adding 2^52 + 1023 (its bits then hold the biased exponent: AVX2 has no
+# vector conversion of doubles to 64-bit integers).
+_LN2_HI64, _LN2_LO64, _EXP_MAX64 = 6.93147180369123816490e-01, 1.90821492927058770002e-10, 708.0
+_TWO52_BIAS = 4503599627370496.0 + 1023.0
+_SAMPLES = 128
+
+
+@_jit
+def _exp64_parts(x):
+    """``exp(-x)`` for ``x >= 0`` (``exp(-708)`` beyond 708), as a mantissa
+    and a double whose bits, shifted left by 52, are its power of two."""
+    y = -min(x, _EXP_MAX64)
+    k = np.floor(y * 1.4426950408889634 + 0.5)
+    t = y - k * _LN2_HI64 - k * _LN2_LO64
+    p = 1.0 / 479001600.0
+    for n in range(11, -1, -1):
+        p = p * t + _INV_FACTORIAL[n]
+    return p, k + _TWO52_BIAS
+
+
+_INV_FACTORIAL = np.array([1.0 / math.factorial(n) for n in range(12)])
+
+
+@_jit
+def _moment_terms(M, d0, d1, d2, a0, a1, a2):
+    """D.M.D, D.M.N and N.M.N for a symmetric M (xx, yy, zz, xy, xz, yz)."""
+    m0, m1, m2, m3, m4, m5 = M[0], M[1], M[2], M[3], M[4], M[5]
+    Md0, Md1, Md2 = m0 * d0 + m3 * d1 + m4 * d2, m3 * d0 + m1 * d1 + m5 * d2, m4 * d0 + m5 * d1 + m2 * d2
+    Ma0, Ma1, Ma2 = m0 * a0 + m3 * a1 + m4 * a2, m3 * a0 + m1 * a1 + m5 * a2, m4 * a0 + m5 * a1 + m2 * a2
+    return d0 * Md0 + d1 * Md1 + d2 * Md2, d0 * Ma0 + d1 * Ma1 + d2 * Ma2, a0 * Ma0 + a1 * Ma1 + a2 * Ma2
 
 
 # fmt: off
@@ -241,85 +306,105 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
     or (1, 3, k) without ``gradients``: per link, the emitter's centroid with
     its second moment, or its triangle's 7-point rule (``cubature``), at the
     receiver's six poles, with the receiver's second moment when
-    ``gradients``."""
-    ys = np.empty((7, 3))
-    ws = np.empty(7)
-    acc = np.empty((3, 7))
+    ``gradients``.
+
+    Blocks of emitter samples (a link's centroid, or its seven points): the
+    products each sample shares between the poles are read into contiguous
+    arrays first, then each pole is plain arithmetic over the block
+    (``_exp64_parts`` for its exponential), which vectorises: 51-73 against
+    135-190 ns a link on one thread (docs/design.md, "Compiled kernels").
+    Each channel's gradients come from three sums over its two poles, as in
+    ``links._sampled``."""
+    nq = 7 if cubature else 1
+    per_block = _SAMPLES // nq
+    geo = np.zeros((19, _SAMPLES))
+    D0, D1, D2, dd, dN, dn, Nn, wq, N0, N1, N2 = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], \
+        geo[8], geo[9], geo[10]
+    DMD, DMN, NMN, trM, DrD, DrN, NrN, trMr = geo[11], geo[12], geo[13], geo[14], geo[15], geo[16], geo[17], geo[18]
+    s_p, mantissa, two = np.empty(_SAMPLES), np.empty(_SAMPLES), np.empty(_SAMPLES)
+    two_bits = two.view(np.int64)
+    val, u = np.empty((6, _SAMPLES)), np.empty((6, _SAMPLES))
     clear2 = (clearance * z) ** 2
-    DMD = DMN = DrD = DrN = 0.0
-    for i in range(r.shape[0]):
-        a, b = r[i], e[i]
-        x0, x1, x2 = centroid[a, 0], centroid[a, 1], centroid[a, 2]
-        N0, N1, N2 = normal[a, 0], normal[a, 1], normal[a, 2]
-        n0, n1, n2 = normal[b, 0], normal[b, 1], normal[b, 2]
-        if cubature:
-            t = order[b]
-            nq = 7
-            for q in range(7):
-                u, v = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
-                wgt = 1.0 - u - v
-                for j in range(3):
-                    ys[q, j] = u * triangles[t, 0, j] + v * triangles[t, 1, j] + wgt * triangles[t, 2, j]
-                ws[q] = area[b] * TRIANGLE_W[q]
-        else:
-            nq = 1
-            for j in range(3):
-                ys[0, j] = centroid[b, j]
-            ws[0] = area[b]
-        Nn = N0 * n0 + N1 * n1 + N2 * n2
-        Mr = second_moment[a]
-        M = second_moment[b]
-        NMN = _quad(M, N0, N1, N2, N0, N1, N2)
-        trM = M[0] + M[1] + M[2]
-        NrN = _quad(Mr, N0, N1, N2, N0, N1, N2)
-        trMr = Mr[0] + Mr[1] + Mr[2]
-        acc[:] = 0.0
-        for q in range(nq):
-            D0, D1, D2 = ys[q, 0] - x0, ys[q, 1] - x1, ys[q, 2] - x2
-            dd = D0 * D0 + D1 * D1 + D2 * D2
-            dN = D0 * N0 + D1 * N1 + D2 * N2
-            dn = D0 * n0 + D1 * n1 + D2 * n2
-            if not cubature:
-                DMD = _quad(M, D0, D1, D2, D0, D1, D2)
-                DMN = _quad(M, D0, D1, D2, N0, N1, N2)
-            if gradients:
-                DrD = _quad(Mr, D0, D1, D2, D0, D1, D2)
-                DrN = _quad(Mr, D0, D1, D2, N0, N1, N2)
-            wq = ws[q]
-            for p in range(6):
-                ch = p % 3
-                c, zp, sg = offset[p], z[p], sigma[p]
-                h = dn - c * Nn
-                s2 = dd - 2.0 * c * dN + c * c + max(clear2[p] - h * h, 0.0)
-                s = math.sqrt(s2)
-                ss = sg * s
-                ex = math.exp(-ss) * zp
-                inv = 1.0 / s
-                inv3 = inv * inv * inv
-                v = ex * (1.0 + ss) * inv3
-                f1 = -ex * (3.0 + ss * (3.0 + ss)) * inv3 * inv
-                if not cubature or gradients:
-                    f2 = ex * (12.0 + ss * (12.0 + ss * (5.0 + ss))) * inv3 * inv * inv
-                    inv_s2 = inv * inv
-                    if not cubature:
-                        wMw = (DMD - 2.0 * c * DMN + c * c * NMN) * inv_s2
-                        v += 0.5 * (f2 * wMw + f1 * inv * (trM - wMw))
-                    if gradients:
-                        wMw = (DrD - 2.0 * c * DrN + c * c * NrN) * inv_s2
-                        v += 0.5 * (f2 * wMw + f1 * inv * (trMr - wMw))
-                acc[ch, 0] += wq * v
+    k = r.shape[0]
+    for lo in range(0, k, per_block):
+        n_links = min(per_block, k - lo)
+        m = n_links * nq
+        for i in range(n_links):
+            a, b = r[lo + i], e[lo + i]
+            a0, a1, a2 = normal[a, 0], normal[a, 1], normal[a, 2]
+            n0, n1, n2 = normal[b, 0], normal[b, 1], normal[b, 2]
+            Nn_i = a0 * n0 + a1 * n1 + a2 * n2
+            for q in range(nq):
+                j = i * nq + q
+                if cubature:
+                    t = order[b]
+                    bu, bv = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
+                    bw = 1.0 - bu - bv
+                    y0 = bu * triangles[t, 0, 0] + bv * triangles[t, 1, 0] + bw * triangles[t, 2, 0]
+                    y1 = bu * triangles[t, 0, 1] + bv * triangles[t, 1, 1] + bw * triangles[t, 2, 1]
+                    y2 = bu * triangles[t, 0, 2] + bv * triangles[t, 1, 2] + bw * triangles[t, 2, 2]
+                    wq[j] = area[b] * TRIANGLE_W[q]
+                else:
+                    y0, y1, y2 = centroid[b, 0], centroid[b, 1], centroid[b, 2]
+                    wq[j] = area[b]
+                    M = second_moment[b]
+                d0, d1, d2 = y0 - centroid[a, 0], y1 - centroid[a, 1], y2 - centroid[a, 2]
+                D0[j], D1[j], D2[j], N0[j], N1[j], N2[j], Nn[j] = d0, d1, d2, a0, a1, a2, Nn_i
+                dd[j] = d0 * d0 + d1 * d1 + d2 * d2
+                dN[j] = d0 * a0 + d1 * a1 + d2 * a2
+                dn[j] = d0 * n0 + d1 * n1 + d2 * n2
+                if not cubature:
+                    DMD[j], DMN[j], NMN[j] = _moment_terms(M, d0, d1, d2, a0, a1, a2)
+                    trM[j] = M[0] + M[1] + M[2]
                 if gradients:
-                    u = wq * f1 * inv
-                    g0, g1, g2 = u * (c * N0 - D0), u * (c * N1 - D1), u * (c * N2 - D2)
-                    acc[ch, 1] += g0
-                    acc[ch, 2] += g1
-                    acc[ch, 3] += g2
-                    acc[ch, 4] += c * g0
-                    acc[ch, 5] += c * g1
-                    acc[ch, 6] += c * g2
+                    Mr = second_moment[a]
+                    DrD[j], DrN[j], NrN[j] = _moment_terms(Mr, d0, d1, d2, a0, a1, a2)
+                    trMr[j] = Mr[0] + Mr[1] + Mr[2]
+        for p in range(6):
+            c, zp, sg, cl2 = offset[p], z[p], sigma[p], clear2[p]
+            for j in range(m):
+                h = dn[j] - c * Nn[j]
+                s_p[j] = math.sqrt(dd[j] - 2.0 * c * dN[j] + c * c + max(cl2 - h * h, 0.0))
+                mantissa[j], two[j] = _exp64_parts(sg * s_p[j])
+            for j in range(m):
+                two_bits[j] = two_bits[j] << 52
+            val_p, u_p = val[p], u[p]
+            for j in range(m):
+                inv = 1.0 / s_p[j]
+                ss = sg * s_p[j]
+                ex = mantissa[j] * two[j] * zp
+                inv3 = inv * inv * inv
+                f1 = -ex * (3.0 + ss * (3.0 + ss)) * inv3 * inv
+                f2 = ex * (12.0 + ss * (12.0 + ss * (5.0 + ss))) * inv3 * inv * inv
+                inv_s2 = inv * inv
+                wMw = (DMD[j] - 2.0 * c * DMN[j] + c * c * NMN[j]) * inv_s2
+                wMr = (DrD[j] - 2.0 * c * DrN[j] + c * c * NrN[j]) * inv_s2
+                moments = f2 * (wMw + wMr) + f1 * inv * (trM[j] - wMw + trMr[j] - wMr)
+                val_p[j] = wq[j] * (ex * (1.0 + ss) * inv3 + 0.5 * moments)
+                u_p[j] = wq[j] * f1 * inv
         for ch in range(3):
-            for j in range(7 if gradients else 1):
-                out[j, ch, i] = scale[ch] * acc[ch, j]
+            sc, c1, c2 = scale[ch], offset[ch], offset[ch + 3]
+            v1, v2, u1, u2 = val[ch], val[ch + 3], u[ch], u[ch + 3]
+            for i in range(n_links):
+                value, U1, U2, DU0, DU1, DU2, DV0, DV1, DV2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+                for j in range(i * nq, i * nq + nq):
+                    value += v1[j] + v2[j]
+                    if gradients:
+                        w0, w1, w2 = u1[j] + u2[j], c1 * u1[j] + c2 * u2[j], c1 * c1 * u1[j] + c2 * c2 * u2[j]
+                        U1 += w1
+                        U2 += w2
+                        DU0, DU1, DU2 = DU0 + D0[j] * w0, DU1 + D1[j] * w0, DU2 + D2[j] * w0
+                        DV0, DV1, DV2 = DV0 + D0[j] * w1, DV1 + D1[j] * w1, DV2 + D2[j] * w1
+                out[0, ch, lo + i] = sc * value
+                if gradients:
+                    j = i * nq
+                    # d/dx = -sum A f' (D - c N)/s ; d/dN = -sum c A f' (D - c N)/s
+                    out[1, ch, lo + i] = sc * (N0[j] * U1 - DU0)
+                    out[2, ch, lo + i] = sc * (N1[j] * U1 - DU1)
+                    out[3, ch, lo + i] = sc * (N2[j] * U1 - DU2)
+                    out[4, ch, lo + i] = sc * (N0[j] * U2 - DV0)
+                    out[5, ch, lo + i] = sc * (N1[j] * U2 - DV1)
+                    out[6, ch, lo + i] = sc * (N2[j] * U2 - DV2)
 
 
 @_jit
