@@ -577,70 +577,277 @@ def _edge(lo, hi, beta, log_tol, expo, c, cut, g_form, p0, p1, p2, p3, margin):
     return total, lo, min(hi, -cut), max(lo, cut), hi
 
 
+_PAIRS = 16
+_SQRT2, _TAN_PI8, _TINY64, _HUGE64 = math.sqrt(2.0), math.sqrt(2.0) - 1.0, 2.3e-308, 1.7e308
+
+
 @_jit
-def _series(R, t1, Lk, h, sigma, s_far, area, tol, max_terms, S, D):
-    """``form_factor._series_form`` for one pole (without its ``z``); NaN
-    where more than ``max_terms`` terms would be needed. ``S`` (3,) and
-    ``D`` (max_terms,) are scratch."""
-    h2 = h * h
-    for k in range(3):
-        S[k] = math.sqrt(R[k] * R[k] + t1[k] * t1[k] + h2)
-    d01 = 0.5 * (S[0] * S[0] + S[1] * S[1] - Lk[0] * Lk[0])
-    d12 = 0.5 * (S[1] * S[1] + S[2] * S[2] - Lk[1] * Lk[1])
-    d20 = 0.5 * (S[2] * S[2] + S[0] * S[0] - Lk[2] * Lk[2])
-    omega = 2.0 * math.atan2(2.0 * area * h, S[0] * S[1] * S[2] + d01 * S[2] + d12 * S[0] + d20 * S[1])
-    u = sigma * s_far
-    bound = tol * (1.0 + u) * math.exp(-u) * s_far * s_far * s_far * max(omega, 1e-300) / (area * h)
-    N = max_terms + 1
-    term = 0.5 * u * u
-    for n in range(3, max_terms + 2):
-        term *= u * (n - 1) / (n * (n - 2))
-        if n >= 2.0 * u and 2.0 * term <= bound:
-            N = n - 1
-            break
-    if N > max_terms:
-        return np.nan
-    M = N - 3
-    for j in range(M + 2):
-        D[j] = 0.0
-    for k in range(3):
-        d, L = R[k], Lk[k]
-        ta, tb = t1[k], t1[k] + L
-        Sa, Sb = S[k], S[(k + 1) % 3]
-        a2 = d * d + h2
-        wa = ta + Sa if ta >= 0.0 else a2 / (Sa - ta)
-        wb = tb + Sb if tb >= 0.0 else a2 / (Sb - tb)
-        q_odd, q_even = math.log(wb / wa), L
-        D[0] += d * q_odd
-        D[1] += d * L
-        pa_odd, pb_odd, pa_even, pb_even = 1.0 / Sa, 1.0 / Sb, 1.0, 1.0
-        for m in range(1, M + 1):
-            if m % 2 == 1:
-                pa_odd *= Sa * Sa
-                pb_odd *= Sb * Sb
-                q_odd = (tb * pb_odd - ta * pa_odd + m * a2 * q_odd) / (m + 1)
-                D[m + 1] += d * q_odd
-            else:
-                pa_even *= Sa * Sa
-                pb_even *= Sb * Sb
-                q_even = (tb * pb_even - ta * pa_even + m * a2 * q_even) / (m + 1)
-                D[m + 1] += d * q_even
-    total = omega / h
-    p_odd, p_even = -omega / h, 0.0
-    coef = 1.0
-    for n in range(1, N + 1):
-        coef *= sigma / n
-        if n < 2:
-            continue
-        m = n - 3
-        if m % 2 == 0:
-            p_even = D[m + 1] + h2 * p_even
-            term = (1 - n) * coef * p_even / (m + 2)
+def _exp_into(x, out, bits, n):
+    """``out[:n] = exp(-x[:n])`` for ``x >= 0`` (``_exp64_parts``); ``bits``
+    (2, lanes) int64 scratch."""
+    two = bits[0].view(np.float64)
+    for j in range(n):
+        out[j], two[j] = _exp64_parts(x[j])
+    b = bits[0]
+    for j in range(n):
+        b[j] = b[j] << 52
+    for j in range(n):
+        out[j] *= two[j]
+
+
+@_jit
+def _log_into(x, out, bits, n):
+    """``out[:n] = log(x[:n])`` (within 5e-16; NaN unless ``x`` is positive,
+    normal and finite) in plain arithmetic: the exponent and the mantissa
+    m in [1/sqrt 2, sqrt 2) from the bits, then ``2 atanh((m - 1)/(m + 1))``
+    to its tenth term. ``bits`` (2, lanes) int64 scratch."""
+    xi = x.view(np.int64)
+    e_i, m_i = bits[0], bits[1]
+    e_f, m_f = e_i.view(np.float64), m_i.view(np.float64)
+    for j in range(n):
+        b = xi[j]
+        e_i[j] = ((b >> 52) & 0x7FF) | 0x4330000000000000
+        m_i[j] = (b & 0x000FFFFFFFFFFFFF) | 0x3FF0000000000000
+    for j in range(n):
+        e = e_f[j] - _TWO52_BIAS
+        m = m_f[j]
+        big = m > _SQRT2
+        m = 0.5 * m if big else m
+        e = e + 1.0 if big else e
+        s = (m - 1.0) / (m + 1.0)
+        s2 = s * s
+        p = 1.0 / 19.0
+        for i in range(8, -1, -1):
+            p = p * s2 + _INV_ODD[i]
+        value = e * _LN2_HI64 + (e * _LN2_LO64 + 2.0 * s * p)
+        out[j] = value if (x[j] > _TINY64 and x[j] < _HUGE64) else np.nan
+
+
+_INV_ODD = np.array([1.0 / (2 * i + 1) for i in range(9)])
+_ATAN_SERIES = np.array([(-1.0) ** i / (2 * i + 1) for i in range(11)])
+
+
+@_jit
+def _atan2_into(y, x, out, n):
+    """``out[:n] = atan2(y[:n], x[:n])`` for ``y > 0`` (within 5e-16) in
+    plain arithmetic: the ratio of the smaller to the larger reduced below
+    tan(pi/8), halved once more by ``atan t = 2 atan(t / (1 + sqrt(1 + t^2)))``,
+    then the series to its twelfth term."""
+    for j in range(n):
+        ax = abs(x[j])
+        steep = ax <= y[j]
+        t = ax / y[j] if steep else y[j] / ax
+        high = t > _TAN_PI8
+        t = (t - 1.0) / (t + 1.0) if high else t
+        t = t / (1.0 + math.sqrt(1.0 + t * t))
+        t2 = t * t
+        p = -1.0 / 23.0
+        for i in range(10, -1, -1):
+            p = p * t2 + _ATAN_SERIES[i]
+        base = 2.0 * t * p + (0.25 * math.pi if high else 0.0)
+        if steep:
+            out[j] = 0.5 * math.pi - base if x[j] >= 0.0 else 0.5 * math.pi + base
         else:
-            p_odd = D[m + 1] + h2 * p_odd
-            term = (1 - n) * coef * p_odd / (m + 2)
-        total += term if n % 2 == 0 else -term
-    return total
+            out[j] = base if x[j] > 0.0 else math.pi - base
+
+
+@_jit
+def _series_block(n, R, t1, Lk, h, sigma, s_far, area, tol, max_terms, work, D, x_in, x_out, bits, value):
+    """``form_factor._series_form`` for ``n`` poles at once (without their
+    ``z``), into ``value`` (n,); NaN where more than ``max_terms`` terms
+    would be needed. Per pole (lane j): ``R``, ``t1``, ``Lk`` (3, lanes)
+    per edge, ``h``, ``sigma``, ``s_far``, ``area`` (lanes,). ``work``
+    (31, lanes), ``D`` (max_terms + 2, lanes), ``x_in``, ``x_out`` (lanes,)
+    and ``bits`` (2, lanes) int64 are scratch.
+
+    Lanes run side by side, each step one loop over them that writes one
+    or two arrays (more, and the compiler's checks that they do not overlap
+    the arrays read exceed its limit: the loop stays scalar), and all take
+    the block's largest number of terms (those beyond a lane's own count are
+    left out of its sum, as the numpy code does); the arctangent,
+    logarithms and exponential are plain arithmetic too (``_atan2_into``,
+    ``_log_into``, ``_exp_into``)."""
+    # Rows: 0-2 the pole's distance to each edge's first vertex, 3-5 the
+    # logarithms of the edges' ratios, then per-lane values.
+    S = work
+    oy, ox, omega, ex, bound, term, N = work[9], work[10], work[11], work[12], work[13], work[14], work[15]
+    q, pa, pb, a2, Sa2, Sb2, tb = work[16], work[17], work[18], work[19], work[20], work[21], work[22]
+    total, p_odd, p_even, coef, h2 = work[23], work[24], work[25], work[26], work[27]
+    q_other, pa_other, pb_other = work[28], work[29], work[30]
+    for j in range(n):
+        h2[j] = h[j] * h[j]
+    for j in range(n):
+        oy[j] = 2.0 * area[j] * h[j]
+    for k in range(3):
+        Sk, Rk, Tk = S[k], R[k], t1[k]
+        for j in range(n):
+            Sk[j] = math.sqrt(Rk[j] * Rk[j] + Tk[j] * Tk[j] + h2[j])
+    S0, S1, S2, L0, L1, L2 = S[0], S[1], S[2], Lk[0], Lk[1], Lk[2]
+    for j in range(n):
+        s0, s1, s2 = S0[j], S1[j], S2[j]
+        d01 = 0.5 * (s0 * s0 + s1 * s1 - L0[j] * L0[j])
+        d12 = 0.5 * (s1 * s1 + s2 * s2 - L1[j] * L1[j])
+        d20 = 0.5 * (s2 * s2 + s0 * s0 - L2[j] * L2[j])
+        ox[j] = s0 * s1 * s2 + d01 * s2 + d12 * s0 + d20 * s1
+    _atan2_into(oy, ox, omega, n)
+    for j in range(n):
+        omega[j] *= 2.0
+    for j in range(n):
+        x_in[j] = sigma[j] * s_far[j]
+    _exp_into(x_in, ex, bits, n)
+    for k in range(3):
+        Sa, Sb, Rk, Tk, Lkk = S[k], S[(k + 1) % 3], R[k], t1[k], Lk[k]
+        for j in range(n):
+            # asinh(tb / a) - asinh(ta / a) as the log of a ratio, free of cancellation for t < 0.
+            r2 = Rk[j] * Rk[j] + h2[j]
+            ta, tbj, sa, sb = Tk[j], Tk[j] + Lkk[j], Sa[j], Sb[j]
+            wa = ta + sa if ta >= 0.0 else r2 / (sa - ta)
+            wb = tbj + sb if tbj >= 0.0 else r2 / (sb - tbj)
+            x_in[j] = wb / wa
+        _log_into(x_in, S[3 + k], bits, n)
+    for j in range(n):
+        sf = s_far[j]
+        u = sigma[j] * sf
+        bound[j] = tol * (1.0 + u) * ex[j] * sf * sf * sf * max(omega[j], 1e-300) / (area[j] * h[j])
+    for j in range(n):
+        u = sigma[j] * s_far[j]
+        term[j] = 0.5 * u * u
+    for j in range(n):
+        N[j] = max_terms + 1.0
+    for m in range(3, max_terms + 2):
+        step = (m - 1) / (m * (m - 2))
+        left = 0
+        for j in range(n):
+            u = sigma[j] * s_far[j]
+            t = term[j] * u * step
+            term[j] = t
+            met = N[j] > max_terms and m >= 2.0 * u and 2.0 * t <= bound[j]
+            N[j] = m - 1.0 if met else N[j]
+        for j in range(n):
+            left += 1 if N[j] > max_terms else 0
+        if left == 0:
+            break
+    top = 2
+    for j in range(n):
+        if N[j] <= max_terms:
+            top = max(top, int(N[j]))
+    M = top - 3
+    for i in range(M + 2):
+        Di = D[i]
+        for j in range(n):
+            Di[j] = 0.0
+    D0, D1 = D[0], D[1]
+    for k in range(3):
+        Sa, Sb, Rk, Tk, Lkk, lg = S[k], S[(k + 1) % 3], R[k], t1[k], Lk[k], S[3 + k]
+        for j in range(n):
+            D0[j] += Rk[j] * lg[j]
+        for j in range(n):
+            D1[j] += Rk[j] * Lkk[j]
+        if M < 1:
+            continue
+        for j in range(n):
+            a2[j] = Rk[j] * Rk[j] + h2[j]
+        for j in range(n):
+            Sa2[j] = Sa[j] * Sa[j]
+        for j in range(n):
+            Sb2[j] = Sb[j] * Sb[j]
+        for j in range(n):
+            tb[j] = Tk[j] + Lkk[j]
+        # The odd chain (from the logarithm and 1/S) and the even one (from L and 1).
+        for j in range(n):
+            q[j], q_other[j] = lg[j], Lkk[j]
+        for j in range(n):
+            pa[j], pa_other[j] = 1.0 / Sa[j], 1.0
+        for j in range(n):
+            pb[j], pb_other[j] = 1.0 / Sb[j], 1.0
+        for m in range(1, M + 1):
+            qm, pam, pbm = (q, pa, pb) if m % 2 == 1 else (q_other, pa_other, pb_other)
+            inv = 1.0 / (m + 1)
+            for j in range(n):
+                pam[j] *= Sa2[j]
+            for j in range(n):
+                pbm[j] *= Sb2[j]
+            for j in range(n):
+                qm[j] = (tb[j] * pbm[j] - Tk[j] * pam[j] + m * a2[j] * qm[j]) * inv
+            Dm = D[m + 1]
+            for j in range(n):
+                Dm[j] += Rk[j] * qm[j]
+    for j in range(n):
+        total[j] = omega[j] / h[j]
+    for j in range(n):
+        p_odd[j] = -omega[j] / h[j]
+    for j in range(n):
+        p_even[j] = 0.0
+    for j in range(n):
+        coef[j] = 1.0
+    for m in range(1, M + 4):
+        inv = 1.0 / m
+        for j in range(n):
+            coef[j] *= sigma[j] * inv
+        if m < 2:
+            continue
+        i = m - 3
+        weight = (1.0 if m % 2 == 0 else -1.0) * (1 - m) / (i + 2)
+        P = p_even if i % 2 == 0 else p_odd
+        Di = D[i + 1]
+        for j in range(n):
+            P[j] = Di[j] + h2[j] * P[j]
+        for j in range(n):
+            total[j] += weight * coef[j] * P[j] if m <= N[j] else 0.0
+    for j in range(n):
+        value[j] = total[j] if N[j] <= max_terms else np.nan
+
+
+@_jit
+def _pole_quadrature(R, t1, Lk, h, inside, rho2, diam, area, sg, zp, tol, growth, decay_cutoff, margin):
+    """``form_factor``'s edge quadrature of one pole: the G form (the pole
+    over or near the triangle) or the outside form (without ``z``'s sign
+    convention changed: the value is the integral)."""
+    s_near = math.sqrt(rho2 + h * h)
+    if inside:
+        tol_e = tol
+    else:
+        spread = 2.0 * min(math.pi, diam / math.sqrt(rho2)) * s_near * s_near / area
+        tol_e = tol / (1.0 + spread)
+    log_tol = math.log(1.0 / tol_e)
+    g_form = inside or (rho2 <= h * h and sg * (s_near - h) <= 3.0)
+    total = 0.0
+    if g_form:
+        expo = sg * h > growth or sg * (diam + h) > decay_cutoff
+        for k in range(3):
+            Rk = R[k]
+            S = math.sqrt(Rk * Rk + h * h)
+            q0 = Rk * Rk / (S + h)
+            if not q0 > 0.0:
+                continue
+            v1 = math.asinh(t1[k] / S)
+            v2 = math.asinh((t1[k] + Lk[k]) / S)
+            beta = math.acos(-h / S)
+            cc, cut = 0.0, np.inf
+            if expo:
+                cc = (h - growth / sg) / S
+                cut = math.acosh(max((h + decay_cutoff / sg) / S, 1.0))
+            part, la, ha, lb, hb = _edge(v1, v2, beta, log_tol, expo, cc, cut, True, S, h, sg, q0, margin)
+            total += Rk * part
+            for ta, tb in ((la, ha), (lb, hb)):
+                if tb > ta:
+                    total += math.atan(S * math.sinh(tb) / Rk) - math.atan(S * math.sinh(ta) / Rk)
+        return zp * math.exp(-sg * h) / h * total
+    expo = sg * (s_near - h) > growth or sg * diam > decay_cutoff
+    for k in range(3):
+        a = abs(R[k])
+        if not a > 0.0:
+            continue
+        u1 = math.asinh(t1[k] / a)
+        u2 = math.asinh((t1[k] + Lk[k]) / a)
+        cc, cut = 0.0, np.inf
+        if expo:
+            reach = math.sqrt(max((s_near + decay_cutoff / sg) ** 2 - h * h, 0.0))
+            cut = math.acosh(max(reach / a, 1.0))
+            cc = math.sqrt(max(max(s_near - growth / sg, 0.0) ** 2 - h * h, 0.0)) / a
+        part = _edge(u1, u2, 0.5 * math.pi, log_tol, expo, cc, cut, False, a, h * h, sg, s_near, margin)[0]
+        total += part if R[k] > 0 else -part
+    return -zp * math.exp(-sg * s_near) * total
 
 
 # fmt: off
@@ -651,7 +858,13 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     """``form_factor.form_factor`` (``_pole_integrals``) for pairs i of
     triangle ``triangles[tri_index[i]]`` and receiver ``points[point_index[i]]``
     with normal ``normals[point_index[i]]`` (rows that are not unit, such as
-    degenerate leaves', taken as +z), mm, into ``out`` (3, k)."""
+    degenerate leaves', taken as +z), mm, into ``out`` (3, k).
+
+    Pairs go in blocks of ``_PAIRS``: each pole is decided and, if it takes
+    the 7-point rule or the quadrature, computed at once; the poles that
+    take the series form (most) wait for the block's end and run side by
+    side (``_series_block``); a series that fails takes the quadrature."""
+    lanes = 6 * _PAIRS
     V = np.empty((3, 3))
     E = np.empty((3, 3))
     u = np.empty((3, 3))
@@ -663,141 +876,124 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     TN = np.empty(3)
     R = np.empty(3)
     t1 = np.empty(3)
-    I = np.empty(6)
-    S_v = np.empty(3)
-    D_s = np.empty(series_max_terms)
-    for i in range(tri_index.shape[0]):
-        t, o = tri_index[i], point_index[i]
-        x0, x1, x2 = points[o, 0], points[o, 1], points[o, 2]
-        N0, N1, N2 = normals[o, 0], normals[o, 1], normals[o, 2]
-        length = math.sqrt(N0 * N0 + N1 * N1 + N2 * N2)
-        if length > 0.5:
-            N0, N1, N2 = N0 / length, N1 / length, N2 / length
-        else:
-            N0, N1, N2 = 0.0, 0.0, 1.0
-        for k in range(3):
-            for j in range(3):
-                V[k, j] = triangles[t, k, j]
-        for k in range(3):
-            for j in range(3):
-                E[k, j] = V[(k + 1) % 3, j] - V[k, j]
-            Lk[k] = math.sqrt(E[k, 0] ** 2 + E[k, 1] ** 2 + E[k, 2] ** 2)
-        a0, a1, a2 = E[0, 0], E[0, 1], E[0, 2]
-        b0, b1, b2 = V[2, 0] - V[0, 0], V[2, 1] - V[0, 1], V[2, 2] - V[0, 2]
-        c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
-        area2 = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        diam = max(Lk[0], Lk[1], Lk[2])
-        deg = area2 <= degenerate_ratio * diam * diam or diam == 0.0
-        area = 0.5 * area2
-        if not deg:
-            c0, c1, c2 = c0 / area2, c1 / area2, c2 / area2
-        for k in range(3):
-            inv = 1.0 / Lk[k] if Lk[k] > 0 else 1.0
-            for j in range(3):
-                u[k, j] = E[k, j] * inv
-            m_in[k, 0] = c1 * u[k, 2] - c2 * u[k, 1]
-            m_in[k, 1] = c2 * u[k, 0] - c0 * u[k, 2]
-            m_in[k, 2] = c0 * u[k, 1] - c1 * u[k, 0]
-            w0, w1, w2 = V[k, 0] - x0, V[k, 1] - x1, V[k, 2] - x2
-            R0[k] = -(m_in[k, 0] * w0 + m_in[k, 1] * w1 + m_in[k, 2] * w2)
-            RN[k] = m_in[k, 0] * N0 + m_in[k, 1] * N1 + m_in[k, 2] * N2
-            T0[k] = u[k, 0] * w0 + u[k, 1] * w1 + u[k, 2] * w2
-            TN[k] = -(u[k, 0] * N0 + u[k, 1] * N1 + u[k, 2] * N2)
-        H0 = -(c0 * (V[0, 0] - x0) + c1 * (V[0, 1] - x1) + c2 * (V[0, 2] - x2))
-        HN = c0 * N0 + c1 * N1 + c2 * N2
-        for p in range(6):
-            c, zp, sg = offset[p], z[p], sigma[p]
-            if deg:
-                d0 = (V[0, 0] + V[1, 0] + V[2, 0]) / 3.0 - (x0 + c * N0)
-                d1 = (V[0, 1] + V[1, 1] + V[2, 1]) / 3.0 - (x1 + c * N1)
-                d2 = (V[0, 2] + V[1, 2] + V[2, 2]) / 3.0 - (x2 + c * N2)
-                s = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), clearance * zp)
-                I[p] = area * _pole_term(s, zp, sg)
-                continue
-            h_true = H0 + HN * c
-            h = max(abs(h_true), clearance * zp)
-            inside = True
-            rho2 = np.inf
-            far2 = 0.0
+    I = np.empty((_PAIRS, 6))
+    lane_R, lane_t1, lane_L = np.empty((3, lanes)), np.empty((3, lanes)), np.empty((3, lanes))
+    lane_h, lane_sg, lane_far, lane_area = np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes)
+    lane_rho2, lane_diam, lane_value = np.empty(lanes), np.empty(lanes), np.empty(lanes)
+    lane_inside = np.empty(lanes, np.bool_)
+    lane_pair, lane_pole = np.empty(lanes, np.int64), np.empty(lanes, np.int64)
+    work = np.empty((31, lanes))
+    D_s = np.empty((series_max_terms + 2, lanes))
+    x_in, x_out, bits = np.empty(lanes), np.empty(lanes), np.empty((2, lanes), np.int64)
+    k_pairs = tri_index.shape[0]
+    for first in range(0, k_pairs, _PAIRS):
+        n_pairs = min(_PAIRS, k_pairs - first)
+        n = 0
+        for ib in range(n_pairs):
+            i = first + ib
+            t, o = tri_index[i], point_index[i]
+            x0, x1, x2 = points[o, 0], points[o, 1], points[o, 2]
+            N0, N1, N2 = normals[o, 0], normals[o, 1], normals[o, 2]
+            length = math.sqrt(N0 * N0 + N1 * N1 + N2 * N2)
+            if length > 0.5:
+                N0, N1, N2 = N0 / length, N1 / length, N2 / length
+            else:
+                N0, N1, N2 = 0.0, 0.0, 1.0
             for k in range(3):
-                R[k] = R0[k] + RN[k] * c
-                t1[k] = T0[k] + TN[k] * c
-                inside = inside and R[k] >= 0.0
-                tn = min(max(t1[k], 0.0), t1[k] + Lk[k])
-                rho2 = min(rho2, R[k] * R[k] + tn * tn)
-                far2 = max(far2, R[k] * R[k] + t1[k] * t1[k])
-            if inside:
-                rho2 = 0.0
-            s_near = math.sqrt(rho2 + h * h)
-            eta = diam / s_near
-            far = 0.5 * (eta + sg * diam)
-            far3 = far * far * far
-            if 0.1 * far3 * far3 <= tol:
-                total = 0.0
-                for q in range(7):
-                    ba, bb = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
-                    bc = 1.0 - ba - bb
-                    q0 = ba * V[0, 0] + bb * V[1, 0] + bc * V[2, 0] - x0
-                    q1 = ba * V[0, 1] + bb * V[1, 1] + bc * V[2, 1] - x1
-                    q2 = ba * V[0, 2] + bb * V[1, 2] + bc * V[2, 2] - x2
-                    s2 = q0 * q0 + q1 * q1 + q2 * q2 - 2.0 * c * (q0 * N0 + q1 * N1 + q2 * N2) + c * c
-                    s2 += h * h - h_true * h_true
-                    total += TRIANGLE_W[q] * _pole_term(math.sqrt(s2), zp, sg)
-                I[p] = area * total
-                continue
-            s_far = math.sqrt(far2 + h * h)
-            if sg * s_far <= series_max_u:
-                value = _series(R, t1, Lk, h, sg, s_far, area, tol, series_max_terms, S_v, D_s)
-                if value == value:
-                    I[p] = zp * value
+                for j in range(3):
+                    V[k, j] = triangles[t, k, j]
+            for k in range(3):
+                for j in range(3):
+                    E[k, j] = V[(k + 1) % 3, j] - V[k, j]
+                Lk[k] = math.sqrt(E[k, 0] ** 2 + E[k, 1] ** 2 + E[k, 2] ** 2)
+            a0, a1, a2 = E[0, 0], E[0, 1], E[0, 2]
+            b0, b1, b2 = V[2, 0] - V[0, 0], V[2, 1] - V[0, 1], V[2, 2] - V[0, 2]
+            c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+            area2 = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+            diam = max(Lk[0], Lk[1], Lk[2])
+            deg = area2 <= degenerate_ratio * diam * diam or diam == 0.0
+            area = 0.5 * area2
+            if not deg:
+                c0, c1, c2 = c0 / area2, c1 / area2, c2 / area2
+            for k in range(3):
+                inv = 1.0 / Lk[k] if Lk[k] > 0 else 1.0
+                for j in range(3):
+                    u[k, j] = E[k, j] * inv
+                m_in[k, 0] = c1 * u[k, 2] - c2 * u[k, 1]
+                m_in[k, 1] = c2 * u[k, 0] - c0 * u[k, 2]
+                m_in[k, 2] = c0 * u[k, 1] - c1 * u[k, 0]
+                w0, w1, w2 = V[k, 0] - x0, V[k, 1] - x1, V[k, 2] - x2
+                R0[k] = -(m_in[k, 0] * w0 + m_in[k, 1] * w1 + m_in[k, 2] * w2)
+                RN[k] = m_in[k, 0] * N0 + m_in[k, 1] * N1 + m_in[k, 2] * N2
+                T0[k] = u[k, 0] * w0 + u[k, 1] * w1 + u[k, 2] * w2
+                TN[k] = -(u[k, 0] * N0 + u[k, 1] * N1 + u[k, 2] * N2)
+            H0 = -(c0 * (V[0, 0] - x0) + c1 * (V[0, 1] - x1) + c2 * (V[0, 2] - x2))
+            HN = c0 * N0 + c1 * N1 + c2 * N2
+            for p in range(6):
+                c, zp, sg = offset[p], z[p], sigma[p]
+                if deg:
+                    d0 = (V[0, 0] + V[1, 0] + V[2, 0]) / 3.0 - (x0 + c * N0)
+                    d1 = (V[0, 1] + V[1, 1] + V[2, 1]) / 3.0 - (x1 + c * N1)
+                    d2 = (V[0, 2] + V[1, 2] + V[2, 2]) / 3.0 - (x2 + c * N2)
+                    s = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), clearance * zp)
+                    I[ib, p] = area * _pole_term(s, zp, sg)
                     continue
-            if inside:
-                tol_e = tol
-            else:
-                spread = 2.0 * min(math.pi, diam / math.sqrt(rho2)) * s_near * s_near / area
-                tol_e = tol / (1.0 + spread)
-            log_tol = math.log(1.0 / tol_e)
-            g_form = inside or (rho2 <= h * h and sg * (s_near - h) <= 3.0)
-            total = 0.0
-            if g_form:
-                expo = sg * h > growth or sg * (diam + h) > decay_cutoff
+                h_true = H0 + HN * c
+                h = max(abs(h_true), clearance * zp)
+                inside = True
+                rho2 = np.inf
+                far2 = 0.0
                 for k in range(3):
-                    Rk = R[k]
-                    S = math.sqrt(Rk * Rk + h * h)
-                    q0 = Rk * Rk / (S + h)
-                    if not q0 > 0.0:
-                        continue
-                    v1 = math.asinh(t1[k] / S)
-                    v2 = math.asinh((t1[k] + Lk[k]) / S)
-                    beta = math.acos(-h / S)
-                    cc, cut = 0.0, np.inf
-                    if expo:
-                        cc = (h - growth / sg) / S
-                        cut = math.acosh(max((h + decay_cutoff / sg) / S, 1.0))
-                    part, la, ha, lb, hb = _edge(v1, v2, beta, log_tol, expo, cc, cut, True, S, h, sg, q0, margin)
-                    total += Rk * part
-                    for ta, tb in ((la, ha), (lb, hb)):
-                        if tb > ta:
-                            total += math.atan(S * math.sinh(tb) / Rk) - math.atan(S * math.sinh(ta) / Rk)
-                I[p] = zp * math.exp(-sg * h) / h * total
+                    R[k] = R0[k] + RN[k] * c
+                    t1[k] = T0[k] + TN[k] * c
+                    inside = inside and R[k] >= 0.0
+                    tn = min(max(t1[k], 0.0), t1[k] + Lk[k])
+                    rho2 = min(rho2, R[k] * R[k] + tn * tn)
+                    far2 = max(far2, R[k] * R[k] + t1[k] * t1[k])
+                if inside:
+                    rho2 = 0.0
+                s_near = math.sqrt(rho2 + h * h)
+                eta = diam / s_near
+                far = 0.5 * (eta + sg * diam)
+                far3 = far * far * far
+                if 0.1 * far3 * far3 <= tol:
+                    total = 0.0
+                    for q in range(7):
+                        ba, bb = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
+                        bc = 1.0 - ba - bb
+                        q0 = ba * V[0, 0] + bb * V[1, 0] + bc * V[2, 0] - x0
+                        q1 = ba * V[0, 1] + bb * V[1, 1] + bc * V[2, 1] - x1
+                        q2 = ba * V[0, 2] + bb * V[1, 2] + bc * V[2, 2] - x2
+                        s2 = q0 * q0 + q1 * q1 + q2 * q2 - 2.0 * c * (q0 * N0 + q1 * N1 + q2 * N2) + c * c
+                        s2 += h * h - h_true * h_true
+                        total += TRIANGLE_W[q] * _pole_term(math.sqrt(s2), zp, sg)
+                    I[ib, p] = area * total
+                    continue
+                s_far = math.sqrt(far2 + h * h)
+                if sg * s_far <= series_max_u:
+                    for k in range(3):
+                        lane_R[k, n], lane_t1[k, n], lane_L[k, n] = R[k], t1[k], Lk[k]
+                    lane_h[n], lane_sg[n], lane_far[n], lane_area[n] = h, sg, s_far, area
+                    lane_rho2[n], lane_diam[n], lane_inside[n] = rho2, diam, inside
+                    lane_pair[n], lane_pole[n] = ib, p
+                    n += 1
+                    continue
+                I[ib, p] = _pole_quadrature(R, t1, Lk, h, inside, rho2, diam, area, sg, zp, tol, growth,
+                                            decay_cutoff, margin)  # fmt: skip
+        if n:
+            _series_block(n, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol, series_max_terms,
+                          work, D_s, x_in, x_out, bits, lane_value)  # fmt: skip
+        for j in range(n):
+            ib, p = lane_pair[j], lane_pole[j]
+            if lane_value[j] == lane_value[j]:
+                I[ib, p] = z[p] * lane_value[j]
             else:
-                expo = sg * (s_near - h) > growth or sg * diam > decay_cutoff
-                for k in range(3):
-                    a = abs(R[k])
-                    if not a > 0.0:
-                        continue
-                    u1 = math.asinh(t1[k] / a)
-                    u2 = math.asinh((t1[k] + Lk[k]) / a)
-                    cc, cut = 0.0, np.inf
-                    if expo:
-                        reach = math.sqrt(max((s_near + decay_cutoff / sg) ** 2 - h * h, 0.0))
-                        cut = math.acosh(max(reach / a, 1.0))
-                        cc = math.sqrt(max(max(s_near - growth / sg, 0.0) ** 2 - h * h, 0.0)) / a
-                    part = _edge(u1, u2, 0.5 * math.pi, log_tol, expo, cc, cut, False, a, h * h, sg, s_near, margin)[0]
-                    total += part if R[k] > 0 else -part
-                I[p] = -zp * math.exp(-sg * s_near) * total
-        for ch in range(3):
-            out[ch, i] = scale[ch] * (I[ch] + I[ch + 3])
+                I[ib, p] = _pole_quadrature(lane_R[:, j], lane_t1[:, j], lane_L[:, j], lane_h[j], lane_inside[j],
+                                            lane_rho2[j], lane_diam[j], lane_area[j], lane_sg[j], z[p], tol, growth,
+                                            decay_cutoff, margin)  # fmt: skip
+        for ib in range(n_pairs):
+            for ch in range(3):
+                out[ch, first + ib] = scale[ch] * (I[ib, ch] + I[ib, ch + 3])
     return out
 
 

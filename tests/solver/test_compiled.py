@@ -103,6 +103,44 @@ def test_form_factors_match(monkeypatch):
     assert np.median(np.abs(a[big] / b[big] - 1)) < 1e-5
 
 
+def test_plain_arithmetic_exponentials_logarithms_and_arctangents():
+    """The vectorisable functions the oracle, the far coefficients and the
+    series form use, against numpy's, over the ranges they meet and beyond:
+    within a few units in the last place; beyond ``exp``'s clamp the value
+    stays tiny and positive, and a logarithm of anything but a positive
+    normal number is NaN (the series then hands over to the quadrature)."""
+    rng = np.random.default_rng(7)
+    n = 20000
+    x = np.concatenate([rng.uniform(0.0, 750.0, n // 2), np.exp(rng.uniform(-40.0, 6.0, n // 2)), [0.0]])
+    k = x.size
+    out, bits = np.empty(k), np.empty((2, k), np.int64)
+    compiled._exp_into(x, out, bits, k)
+    kept = x <= 700.0
+    np.testing.assert_allclose(out[kept], np.exp(-x[kept]), rtol=3e-15)
+    assert np.all((out[~kept] > 0.0) & (out[~kept] < 1e-300))
+    x32 = x.astype(np.float32)
+    e32 = np.array([float(np.float32(p) * np.int32(b).view(np.float32)) for p, b in map(compiled._exp_parts, x32)])
+    kept = x32 <= 87.0
+    np.testing.assert_allclose(e32[kept], np.exp(-x32[kept].astype(np.float64)), rtol=4e-7)
+    assert np.all((e32[~kept] > 0.0) & (e32[~kept] < 2e-38))
+
+    y = np.concatenate([np.exp(rng.uniform(-700.0, 700.0, n)), 1.0 + rng.uniform(-1e-9, 1e-9, n), [1.0, 0.0, -1.0]])
+    y = np.concatenate([y, [np.inf, np.nan, 1e-310]])
+    k = y.size
+    out, bits = np.empty(k), np.empty((2, k), np.int64)
+    compiled._log_into(y, out, bits, k)
+    good = np.isfinite(y) & (y >= 2.3e-308)
+    np.testing.assert_allclose(out[good], np.log(y[good]), rtol=5e-16, atol=1e-300)
+    assert np.all(np.isnan(out[~good]))
+
+    b = np.exp(rng.uniform(-30.0, 30.0, n))
+    a = rng.standard_normal(n) * np.exp(rng.uniform(-30.0, 30.0, n))
+    a[:4] = [0.0, -0.0, b[2], -b[3]]
+    out = np.empty(n)
+    compiled._atan2_into(b, a, out, n)
+    np.testing.assert_allclose(out, np.arctan2(b, a), rtol=5e-16)
+
+
 @pytest.mark.parametrize("c", [1, 7])
 def test_gather_matches(monkeypatch, c):
     """Sorted (runs of one receiver) and unsorted."""
