@@ -37,6 +37,11 @@ ENABLED = numba is not None
 """Whether the solver uses these kernels (tests switch it off to run the
 numpy code)."""
 
+THREADS = os.cpu_count() or 1
+"""Threads the kernels' callers share work between, one per core (read once:
+``os.cpu_count`` took 8.5 us a call here, and a solve asks about a hundred
+times)."""
+
 FAILURE = ""
 """Why the kernels were switched off after numba was found (``disable``)."""
 
@@ -61,7 +66,7 @@ def _pool():
     global _POOL
     with _POOL_LOCK:
         if _POOL is None:
-            _POOL = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="waxwork")
+            _POOL = ThreadPoolExecutor(THREADS, thread_name_prefix="waxwork")
         return _POOL
 
 
@@ -70,7 +75,7 @@ def piece_size(n, chunk=CHUNK):
     ``chunk``, and as many pieces as a multiple of the threads, all of one
     size (with fixed ``chunk`` pieces, 40K items ran as 32K and 8K, and one
     thread did four fifths of the work; below ``chunk`` nothing was shared)."""
-    threads = os.cpu_count() or 1
+    threads = THREADS
     if threads <= 1 or n <= chunk // 16:
         return max(n, 1)
     pieces = -(-max(-(-n // chunk), threads) // threads) * threads
@@ -89,7 +94,7 @@ def parallel_map(func, n, chunk=None):
     ``parallel_map`` too: no caller waits for a thread that is busy.)"""
     chunk = piece_size(n) if chunk is None else chunk
     bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
-    threads = os.cpu_count() or 1
+    threads = THREADS
     if len(bounds) <= 1 or threads <= 1:
         for b in bounds:
             func(*b)
@@ -1194,6 +1199,18 @@ def renumber_epochs(epoch, dead, renumber):
 
 
 @_jit
+def scatter_columns(store, at, values):
+    """``store[:, :, at] = values`` for ``store`` (c, 3, k) and ``values``
+    (c, 3, j): numpy's fancy assignment makes a pass per row (21 for
+    coefficients with gradients) over the indices."""
+    for i in range(at.shape[0]):
+        a = at[i]
+        for q in range(store.shape[0]):
+            for ch in range(3):
+                store[q, ch, a] = values[q, ch, i]
+
+
+@_jit
 def priority(idx, score, recv, emit, kc, cluster_coef, leaf_coef, E_node, B_node, out):
     """``SubsurfaceSolver._priority`` for the links ``idx`` (k,) of one
     part: ``out[j]`` (k,) is ``score[idx[j]]`` times the largest over
@@ -1210,13 +1227,12 @@ def priority(idx, score, recv, emit, kc, cluster_coef, leaf_coef, E_node, B_node
 
 
 @_jit
-def _shape_change(corners, at_now, hist, at_then, c_now, c_then):
+def _shape_change(corners, at_now, hist, at_then, c_now, c_then, u1, u0):
     """``links._corner_change`` for one near link: the largest change of its
     emitter corners' distances and heights from the receiver, and of its
-    edges. ``c_now``, ``c_then`` (7,): the receiver's components."""
+    edges. ``c_now``, ``c_then`` (7,): the receiver's components; ``u1``,
+    ``u0`` (3, 3) scratch."""
     worst = 0.0
-    u1 = np.empty((3, 3))
-    u0 = np.empty((3, 3))
     for j in range(3):
         for i in range(3):
             u1[j, i] = corners[3 * j + i, at_now] - c_now[i]
@@ -1266,6 +1282,7 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
     o_now = np.empty(7)
     o_then = np.empty(7)
     inv = np.empty(12)
+    u1, u0 = np.empty((3, 3)), np.empty((3, 3))
     for i in range(r.shape[0]):
         a, b = r[i], e[i]
         score = reach[a] + reach[b]
@@ -1288,7 +1305,7 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
                 m = abs(inv[0] - inv[6]) + abs(inv[4] - inv[10]) + abs(inv[5] - inv[11])
                 m += z_v * ((abs(inv[1] - inv[7]) + abs(inv[2] - inv[8])) / scale + abs(inv[3] - inv[9]))
                 if at >= near_from:
-                    m += _shape_change(corners, b, hist_corners, row * L + b, c_now, c_then)
+                    m += _shape_change(corners, b, hist_corners, row * L + b, c_now, c_then, u1, u0)
                 score = (3.0 / scale + sigma) * m
         out[i] = score
     return out

@@ -4,7 +4,6 @@ the leaves (with the far links' first-order terms), on arrays in tree order.
 """
 
 import itertools
-import os
 
 import numpy as np
 
@@ -54,7 +53,7 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
             if spare is not None:
                 threads = 1 + len(spare) if recv.size >= compiled.CHUNK // 8 else 1
             else:
-                threads = (os.cpu_count() or 1) if recv.size >= 2 * out.shape[0] else 1
+                threads = compiled.THREADS if recv.size >= 2 * out.shape[0] else 1
             share = -(-recv.size // threads)
             outs = [out] + (spare if spare is not None else [np.zeros_like(out) for _ in range(1, threads)])
             none = np.zeros(0, np.int64)

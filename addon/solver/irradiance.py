@@ -13,7 +13,6 @@ strength 1 shows its colour. A white diffuse surface therefore renders as
 """
 
 import functools
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -358,7 +357,7 @@ def _rasterize_depth(x, y, q, faces, res, perspective):
         # A map per thread over its share of the triangles, then the nearest.
         faces = np.ascontiguousarray(faces, np.int64)
         T = len(faces)
-        share = max(-(-T // (os.cpu_count() or 1)), 1)
+        share = max(-(-T // compiled.THREADS), 1)
         bufs = np.full((max(-(-T // share), 1), res * res), np.inf, dtype=np.float32)
 
         def part(lo, hi):

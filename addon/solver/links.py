@@ -782,17 +782,23 @@ def components(geom, dtype=np.float64):
     return geom.components(dtype)
 
 
-def link_staleness(geom, corners, history, motion, r, e, epoch, position, bounds, material, limit):
+def motion_reach(motion, material):
+    """Each node's largest motion over the history's rows (``History.motion``
+    (rows, n)) times the kernel's largest log-derivative (n,): a bound on
+    the staleness it can give a link, shared by every link of a solve."""
+    return (3.0 / float(material.z_r.min()) + float(material.sigma_tr.max())) * motion.max(axis=0)
+
+
+def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position, bounds, material, limit):
     """Staleness (k,) of links (r, e, epoch (k,) each) of a ``Links`` with
     run ``bounds``, at ``position`` (k,) in it (None: all of it, in order):
-    from each end's motion (``staleness``), and for links that this finds
+    from each end's motion (``staleness``; ``reach``: ``motion_reach``), and for links that this finds
     stale, from the ends' motion relative to each other
     (``relative_staleness``; cluster receivers' gradients then follow the
     pair's turn, ``turn_gradients``). ``corners`` (9, L) float32: the leaf
     triangles now (a row of ``History.corners``)."""
     if compiled.ENABLED:
         z_r, z_v, sigma = float(material.z_r.min()), float(material.z_v.max()), float(material.sigma_tr.max())
-        reach = (3.0 / z_r + sigma) * motion.max(axis=0)
         now = components(geom, np.float32)
         then, hist_corners = history.data.reshape(7, -1), history.corners.reshape(9, -1)
         given = np.zeros(0, np.int64) if position is None else position
@@ -807,7 +813,7 @@ def link_staleness(geom, corners, history, motion, r, e, epoch, position, bounds
 
         compiled.parallel_map(part, r.shape[0], 1 << 18)
         return score
-    score = staleness(geom, motion, r, e, epoch, material, limit)
+    score = staleness(geom, motion, reach, r, e, epoch, material, limit)
     k = np.flatnonzero(score > limit)
     at = k if position is None else position[k]
     if k.size:
@@ -816,17 +822,16 @@ def link_staleness(geom, corners, history, motion, r, e, epoch, position, bounds
     return score
 
 
-def staleness(geom, motion, r, e, epoch, material, limit):
+def staleness(geom, motion, reach, r, e, epoch, material, limit):
     """Estimated relative change (k,) of link coefficients since their epoch:
     the kernel's log-derivative ``3/d + sigma_tr`` times the motion of both
     ends (``History.motion``; d the centroid distance, at least the node
     radii plus z_r). Values that cannot exceed ``limit`` are left at a bound
-    (d at its least, and then each node's largest motion over the rows)."""
+    (d at its least, and then each node's largest motion over the rows,
+    ``reach``: ``motion_reach``)."""
     n = motion.shape[1]
     z, sigma = float(material.z_r.min()), float(material.sigma_tr.max())
-    # First a bound from each node's largest motion over all rows and the
-    # least distance: most links of a pose end where nothing moved.
-    reach = (3.0 / z + sigma) * motion.max(axis=0)
+    # First the bound: most links of a pose end where nothing moved.
     out = np.take(reach, r) + np.take(reach, e)
     idx = np.flatnonzero(out > limit)
     if idx.size == 0:

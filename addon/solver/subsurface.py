@@ -9,7 +9,6 @@ deforms, in the evaluation modes of section 5.5:
 4. evaluation: pull up E, gather over links, push down, average at vertices.
 """
 
-import os
 import threading
 import time
 
@@ -224,7 +223,9 @@ class SubsurfaceSolver:
                 out = lk.far_coefficients(
                     self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, run < 2, out
                 )
-            if not whole:
+            if not whole and compiled.ENABLED:
+                compiled.scatter_columns(store, at, out)
+            elif not whole:
                 store[:, :, at] = out
             seconds[run == 4] += time.perf_counter() - t
         return seconds
@@ -283,10 +284,14 @@ class SubsurfaceSolver:
             # Nothing moved since the last solve, which kept its scores.
             return self._relink_scored(parts, [scores[id(p)][1] for p in parts], E_node)
         motion = history.motion(self.geom, self.material)
+        motion = (motion, lk.motion_reach(motion, self.material))
         if self.update_budget is None:
             # Every 64th link first: a whole-mesh deformation goes straight
             # to a new link set, without scoring every link.
-            sample = [np.flatnonzero(~p.dead)[::64] for p in parts]
+            sample = []
+            for p in parts:
+                every = np.arange(0, p.recv.shape[0], 64)
+                sample.append(every[~p.dead[every]])
             hits = sum(
                 int(np.count_nonzero(self._staleness(p, motion, limit, i) > limit))
                 for p, i in zip(parts, sample, strict=True)
@@ -374,10 +379,11 @@ class SubsurfaceSolver:
 
     def _staleness(self, links, motion, limit, idx=None):
         """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
-        (``links.link_staleness``)."""
+        (``links.link_staleness``; ``motion``: ``History.motion`` and its
+        ``links.motion_reach``)."""
         at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
-        args = (self.geom, self._corners(), self._history, motion, r, e, epoch, idx, links.bounds)
+        args = (self.geom, self._corners(), self._history, *motion, r, e, epoch, idx, links.bounds)
         return lk.link_staleness(*args, self.material, limit)
 
     def _corners(self):
@@ -544,7 +550,7 @@ class SubsurfaceSolver:
         it, and that scale."""
         peak = float(E_node.max(initial=0.0)) or 1.0
         E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
-        threads = (os.cpu_count() or 1) if spare and compiled.ENABLED else 1
+        threads = compiled.THREADS if spare and compiled.ENABLED else 1
         acc = [np.zeros((self.tree.n_nodes, 7, 3)) for _ in range(threads)]
         leaf = [np.zeros((self.tree.n_leaves, 1, 3)) for _ in range(threads)]
         return acc, leaf, E_channels, peak

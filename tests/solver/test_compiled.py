@@ -278,6 +278,7 @@ def test_staleness_matches(monkeypatch):
     s.update_geometry(bent)
     links = s._links[0]
     motion = s._history.motion(s.geom, s.material)
+    motion = (motion, lk.motion_reach(motion, s.material))
     a, b = both(monkeypatch, lambda: s._staleness(links, motion, 0.01))
     limit = 0.01
     assert 0 < np.count_nonzero(a > limit) < a.size
@@ -336,7 +337,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
 
     used = ["link_badness", "round_counts", "round_write", "arrange", "far_coefficients", "form_factor", "gather",
             "push_down", "staleness", "turn_gradients", "face_frames", "point_scale", "project_perspective",
-            "rasterize_depth", "shadow_visibility", "light_sum", "pull_up"]  # fmt: skip
+            "rasterize_depth", "shadow_visibility", "light_sum", "pull_up", "scatter_columns"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
@@ -449,7 +450,7 @@ def test_parallel_pieces_are_equal_and_a_multiple_of_the_threads(monkeypatch, th
     """Every thread gets the same share (fixed 32K pieces split 40K items as
     32K and 8K), no piece is over the chunk, small calls stay whole, and
     ``parallel_map`` covers [0, n) once with those pieces."""
-    monkeypatch.setattr(compiled.os, "cpu_count", lambda: threads)
+    monkeypatch.setattr(compiled, "THREADS", threads)
     for n in (2_000, 5_000, 40_000, 70_000, 1_000_003):
         size = compiled.piece_size(n)
         pieces = -(-n // size)
