@@ -1013,21 +1013,23 @@ def _opens_emitter(ri, ei, bad_e, bad_r, is_leaf, radius):
 
 
 @_jit
-def round_counts(r, e, bad_e, bad_r, is_leaf, radius, child_ptr, first, last, counts):
-    """Into ``counts`` (3,): how many of the candidates [first, last) of a
-    ``links.refine`` round the oracle accepts, how many become near links,
-    and how many candidates they open for the next round (``round_write``)."""
-    n_far = n_near = n_next = 0
+def round_counts(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, n_leaves, first, last, counts):
+    """Into ``counts`` (6,): how many of the candidates [first, last) of a
+    ``links.refine`` round the oracle accepts into each run of far links
+    (``links.RUNS``: cluster or leaf receiver, point or 7-point emitter),
+    how many become near links, and how many candidates they open for the
+    next round (``round_write``)."""
+    for j in range(6):
+        counts[j] = 0
     for i in range(first, last):
         ri, ei = r[i], e[i]
         if bad_e[i] <= 1.0 and bad_r[i] <= 1.0:
-            n_far += 1
+            counts[2 * (ri < n_leaves) + cubature[i]] += 1
         elif is_leaf[ri] and is_leaf[ei]:
-            n_near += 1
+            counts[4] += 1
         else:
             node = ei if _opens_emitter(ri, ei, bad_e[i], bad_r[i], is_leaf, radius) else ri
-            n_next += child_ptr[node + 1] - child_ptr[node]
-    counts[0], counts[1], counts[2] = n_far, n_near, n_next
+            counts[5] += child_ptr[node + 1] - child_ptr[node]
 
 
 # fmt: off
@@ -1062,6 +1064,36 @@ def round_write(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, childr
                 c += 1
 
 
+# fmt: off
+@_jit
+def round_write_runs(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, n_leaves, first, last, at,
+                     recv, emit, next_r, next_e):
+# fmt: on
+    """``round_write`` with the accepted links written straight into their
+    runs (``links.RUNS``) from offsets ``at`` (6,) (five runs, then the next
+    round's candidates): the round's ``links.arrange`` without its sort,
+    for links that are used once (on-the-fly mode)."""
+    nxt = at[5]
+    for i in range(first, last):
+        ri, ei = r[i], e[i]
+        if bad_e[i] <= 1.0 and bad_r[i] <= 1.0:
+            run = 2 * (ri < n_leaves) + cubature[i]
+        elif is_leaf[ri] and is_leaf[ei]:
+            run = 4
+        else:
+            if _opens_emitter(ri, ei, bad_e[i], bad_r[i], is_leaf, radius):
+                for j in range(child_ptr[ei], child_ptr[ei + 1]):
+                    next_r[nxt], next_e[nxt] = ri, children[j]
+                    nxt += 1
+            else:
+                for j in range(child_ptr[ri], child_ptr[ri + 1]):
+                    next_r[nxt], next_e[nxt] = children[j], ei
+                    nxt += 1
+            continue
+        recv[at[run]], emit[at[run]] = ri, ei
+        at[run] += 1
+
+
 def _room(buffers, rows):
     """Resize ``buffers`` (arrays that own their data, sharing a first axis)
     in place to ``rows`` rows, keeping what they hold: ``realloc``, which
@@ -1073,11 +1105,12 @@ def _room(buffers, rows):
 def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, counts, size, links):
     """``round_write`` over all candidates of a round, shared between
     threads, from the ``round_counts`` of each ``size`` of them (``counts``
-    (pieces, 3)): far (receivers, emitters, cubature) and near (receivers,
+    (pieces, 6)): far (receivers, emitters, cubature) and near (receivers,
     emitters) links appended to ``links`` = (far (k, 2), cubature (k,), near
     (j, 2)), arrays that own their data (grown in place), and the next
     round's (receivers, emitters) returned."""
     k = r.shape[0]
+    counts = np.stack([counts[:, :4].sum(axis=1), counts[:, 4], counts[:, 5]], axis=1)
     at = np.cumsum(counts, axis=0) - counts
     n_far, n_near, n_next = counts.sum(axis=0)
     far, far_c, near = links
@@ -1094,6 +1127,28 @@ def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, child
 
     parallel_map(part, k, size)
     return next_r, next_e
+
+
+def refine_round_runs(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, n_leaves, counts, size):
+    """``round_write_runs`` over all candidates of a round, shared between
+    threads (``refine_round``'s ``counts``): the round's links as receivers,
+    emitters (k,) in runs and the runs' bounds (6,) (``links.arrange``'s
+    order without sorting by receiver), and the next round's (receivers,
+    emitters)."""
+    k = r.shape[0]
+    total = counts.sum(axis=0)
+    bounds = np.concatenate([[0], np.cumsum(total[:5])])
+    at = np.cumsum(counts, axis=0) - counts
+    at[:, :5] += bounds[:5]
+    recv, emit = np.empty(bounds[5], np.int64), np.empty(bounds[5], np.int64)
+    next_r, next_e = np.empty(total[5], np.int64), np.empty(total[5], np.int64)
+    args = (r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, n_leaves)
+
+    def part(lo, hi):
+        round_write_runs(*args, lo, hi, at[lo // size], recv, emit, next_r, next_e)
+
+    parallel_map(part, k, size)
+    return (recv, emit, bounds), (next_r, next_e)
 
 
 @_jit

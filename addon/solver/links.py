@@ -251,9 +251,9 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
     the larger of the receiver and the emitter that is over budget and not a
     leaf, and the children form the next round. Links whose nodes
     overlap (self links) always open; leaf pairs that fail become near links.
-    With ``consume``, each round's links go to ``consume(far, cubature,
-    near)`` instead, and none are returned (the on-the-fly mode keeps no more
-    than a round's).
+    With ``consume``, each round's links go to ``consume(links)`` instead, a
+    ``Links`` in runs as ``arrange`` leaves them unsorted, and none are
+    returned (the on-the-fly mode keeps no more than a round's).
 
     Returns
     -------
@@ -281,13 +281,18 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
         if compiled.ENABLED:
             args = (is_leaf, geom.radius, tree.child_ptr, tree.children)
             size = compiled.piece_size(r_cand.size)
-            counts = np.zeros((-(-r_cand.size // size), 3), np.int64)
-            rounds = (args, counts, size)
+            counts = np.zeros((-(-r_cand.size // size), 6), np.int64)
+            rounds = (args, tree.n_leaves, counts, size)
             bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle, rounds)
-            r_cand, e_cand = compiled.refine_round(r_cand, e_cand, bad_e, bad_r, cubature, *args, counts, size, links)
-            if consume is not None:
-                consume(*links)
-                links = _no_links()
+            if consume is None:
+                r_cand, e_cand = compiled.refine_round(
+                    r_cand, e_cand, bad_e, bad_r, cubature, *args, counts, size, links
+                )
+            else:
+                arranged, (r_cand, e_cand) = compiled.refine_round_runs(
+                    r_cand, e_cand, bad_e, bad_r, cubature, *args, tree.n_leaves, counts, size
+                )
+                consume(_without_coefficients(*arranged, by_receiver=False))
             continue
         bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
@@ -297,7 +302,7 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
         cub.append(cubature[ok])
         near.append(np.stack([r_cand[both], e_cand[both]], axis=1))
         if consume is not None:
-            consume(far.pop(), cub.pop(), near.pop())
+            consume(arrange(tree.n_leaves, far.pop(), cub.pop(), near.pop(), by_receiver=False))
         go = ~ok & ~both
         r, e = r_cand[go], e_cand[go]
         # Open the larger node (as in hierarchical radiosity), of those that
@@ -324,17 +329,18 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
     """``_link_badness`` in blocks small enough for the temporaries to stay
     in cache, in single precision: the oracle compares estimates with
     budgets, which need no more (and it runs twice as fast). With the
-    compiled kernels, ``round_counts`` (tree arrays, counts, piece size)
-    also has each block count its refinement round (``compiled.round_counts``)
-    while its links are in cache."""
+    compiled kernels, ``round_counts`` (tree arrays, leaves, counts, piece
+    size) also has each block count its refinement round
+    (``compiled.round_counts``) while its links are in cache."""
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
     geom = oracle_geometry(geom, oracle)
 
-    (leaf, radius, child_ptr, _), counts, size = round_counts or ((None,) * 4, None, None)
+    (leaf, radius, child_ptr, _), n_leaves, counts, size = round_counts or ((None,) * 4, None, None, None)
 
     def count(lo, hi):
-        compiled.round_counts(r, e, bad_e, bad_r, leaf, radius, child_ptr, lo, hi, counts[lo // size])
+        args = (r, e, bad_e, bad_r, cubature, leaf, radius, child_ptr, n_leaves)
+        compiled.round_counts(*args, lo, hi, counts[lo // size])
 
     if compiled.ENABLED and isinstance(oracle, Oracle):
         m = material

@@ -520,14 +520,13 @@ class SubsurfaceSolver:
         counts = {"links": 0, "near": 0}
         seconds = np.zeros(3)  # far, near, gather
 
-        def consume(far, cubature, near):
-            links = lk.arrange(self.tree.n_leaves, far, cubature, near, by_receiver=False)
+        def consume(links):
             seconds[:2] += self._coefficients(links)
             t = time.perf_counter()
             self._gather(links, sums)
             seconds[2] += time.perf_counter() - t
             counts["links"] += links.count
-            counts["near"] += near.shape[0]
+            counts["near"] += int(links.bounds[5] - links.bounds[4])
 
         t = time.perf_counter()
         *_, tested = lk.refine(self.tree, self.geom, self.material, self.oracle, consume=consume)
