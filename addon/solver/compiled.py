@@ -1013,6 +1013,22 @@ def _opens_emitter(ri, ei, bad_e, bad_r, is_leaf, radius):
 
 
 @_jit
+def _open_node(ri, ei, bad_e, bad_r, is_leaf, radius, child_ptr, children, next_r, next_e, at):
+    """The candidates a failing link (ri, ei) opens (``_opens_emitter``),
+    written into ``next_r``, ``next_e`` from ``at``; returns the offset
+    after them."""
+    if _opens_emitter(ri, ei, bad_e, bad_r, is_leaf, radius):
+        for j in range(child_ptr[ei], child_ptr[ei + 1]):
+            next_r[at], next_e[at] = ri, children[j]
+            at += 1
+    else:
+        for j in range(child_ptr[ri], child_ptr[ri + 1]):
+            next_r[at], next_e[at] = children[j], ei
+            at += 1
+    return at
+
+
+@_jit
 def round_counts(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, n_leaves, first, last, counts):
     """Into ``counts`` (6,): how many of the candidates [first, last) of a
     ``links.refine`` round the oracle accepts into each run of far links
@@ -1054,14 +1070,7 @@ def round_write(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, childr
             near[b, 0], near[b, 1] = ri, ei
             b += 1
             continue
-        if _opens_emitter(ri, ei, bad_e[i], bad_r[i], is_leaf, radius):
-            for j in range(child_ptr[ei], child_ptr[ei + 1]):
-                next_r[c], next_e[c] = ri, children[j]
-                c += 1
-        else:
-            for j in range(child_ptr[ri], child_ptr[ri + 1]):
-                next_r[c], next_e[c] = children[j], ei
-                c += 1
+        c = _open_node(ri, ei, bad_e[i], bad_r[i], is_leaf, radius, child_ptr, children, next_r, next_e, c)
 
 
 # fmt: off
@@ -1081,14 +1090,7 @@ def round_write_runs(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, c
         elif is_leaf[ri] and is_leaf[ei]:
             run = 4
         else:
-            if _opens_emitter(ri, ei, bad_e[i], bad_r[i], is_leaf, radius):
-                for j in range(child_ptr[ei], child_ptr[ei + 1]):
-                    next_r[nxt], next_e[nxt] = ri, children[j]
-                    nxt += 1
-            else:
-                for j in range(child_ptr[ri], child_ptr[ri + 1]):
-                    next_r[nxt], next_e[nxt] = children[j], ei
-                    nxt += 1
+            nxt = _open_node(ri, ei, bad_e[i], bad_r[i], is_leaf, radius, child_ptr, children, next_r, next_e, nxt)
             continue
         recv[at[run]], emit[at[run]] = ri, ei
         at[run] += 1
