@@ -1121,7 +1121,7 @@ def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, child
     _room([near], used_near + n_near)
     at[:, 0] += used_far
     at[:, 1] += used_near
-    next_r, next_e = np.empty(n_next, np.int64), np.empty(n_next, np.int64)
+    next_r, next_e = np.empty(n_next, r.dtype), np.empty(n_next, r.dtype)
     args = (r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children)
 
     def part(lo, hi):
@@ -1142,8 +1142,8 @@ def refine_round_runs(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, 
     bounds = np.concatenate([[0], np.cumsum(total[:5])])
     at = np.cumsum(counts, axis=0) - counts
     at[:, :5] += bounds[:5]
-    recv, emit = np.empty(bounds[5], np.int64), np.empty(bounds[5], np.int64)
-    next_r, next_e = np.empty(total[5], np.int64), np.empty(total[5], np.int64)
+    recv, emit = np.empty(bounds[5], r.dtype), np.empty(bounds[5], r.dtype)
+    next_r, next_e = np.empty(total[5], r.dtype), np.empty(total[5], r.dtype)
     args = (r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, n_leaves)
 
     def part(lo, hi):

@@ -99,6 +99,10 @@ class SolidAngleOracle:
 COEF_DTYPE = np.float32
 RUNS = ("cluster point", "cluster cubature", "leaf point", "leaf cubature", "near")
 
+NODE_DTYPE = np.int32
+"""Node indices of refinement candidates with the compiled kernels (2^31
+nodes would be a billion triangles, far beyond memory)."""
+
 
 @dataclass
 class Links:
@@ -276,6 +280,10 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
         # Rounds append to arrays grown in place: joining per-round arrays
         # took a quarter of the refinement at 32K (50 MB copied to fresh pages).
         links = _no_links()
+        # Candidates (and on-the-fly rounds' links) as 32-bit node indices:
+        # half the memory traffic of the rounds, which at 131K triangles
+        # stream 28M candidates.
+        r_cand, e_cand = r_cand.astype(NODE_DTYPE), e_cand.astype(NODE_DTYPE)
     while r_cand.size:
         tested += r_cand.size
         if compiled.ENABLED:
