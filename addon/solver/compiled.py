@@ -174,7 +174,8 @@ def _exp_parts(x):
 # fmt: off
 @_jit
 def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z_r, z_v, sigma, transport_scale,
-                 absolute, relative, emitter_scale, receiver_scale, bad_e, bad_r, cubature):
+                 absolute, relative, emitter_scale, receiver_scale, bad_e, bad_r, cubature, n_leaves, radius64,
+                 child_ptr, action, counts):
 # fmt: on
     """``links._link_badness`` for the default oracle, into ``bad_e``,
     ``bad_r`` (k,) and ``cubature`` (k,) bool, in single precision as the
@@ -187,8 +188,18 @@ def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z
     (no branch, no call: divisions by the budget become products with its
     reciprocal and the exponentials are ``_exp_parts``), which the compiler
     turns into 8-wide vector instructions: 26 against 59 ns a test, the same
-    decisions (docs/design.md, "Compiled kernels")."""
+    decisions (docs/design.md, "Compiled kernels").
+
+    Unless ``action`` is empty, it also decides each candidate's part in its
+    refinement round, as ``round_counts`` (into ``action`` (k,) int8 and
+    ``counts`` (6,)), from the nodes' radii ``radius64`` in double precision
+    as the numpy code's: the block has the nodes' data at hand."""
     zv_max = z_v.max()
+    rounds = action.shape[0] > 0
+    if rounds:
+        for j in range(6):
+            counts[j] = 0
+    leaf_a, rad_a, rad_b = np.empty(_BLOCK, np.bool_), np.empty(_BLOCK), np.empty(_BLOCK)
     inv_relative = _ONE / relative
     emitter_k, receiver_k = emitter_scale / _F(6.0), receiver_scale / _TWO
     block = np.empty((15, _BLOCK), np.float32)
@@ -216,6 +227,8 @@ def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z
             leaf_e[j] = _ONE if is_leaf[b] else _ZERO
             area_e[j] = area[b]
             be[j], br[j], cub[j], over[j] = _ZERO, _ZERO, _ZERO, _ZERO
+            if rounds:
+                leaf_a[j], rad_a[j], rad_b[j] = is_leaf[a], radius64[a], radius64[b]
         for c in range(3):
             zr, zv, sg = z_r[c], z_v[c], sigma[c]
             inv_absolute = _ONE / absolute[c]
@@ -259,6 +272,17 @@ def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z
                 bad_e[lo + j], bad_r[lo + j], cubature[lo + j] = np.inf, np.inf, False
             else:
                 bad_e[lo + j], bad_r[lo + j], cubature[lo + j] = be[j], br[j], cub[j] > _ZERO
+        if rounds:
+            for j in range(m):
+                i = lo + j
+                act = _action(r[i], e[i], bad_e[i], bad_r[i], cubature[i], leaf_a[j], leaf_e[j] > _ZERO, rad_a[j],
+                              rad_b[j], n_leaves)  # fmt: skip
+                action[i] = act
+                if act < 5:
+                    counts[act] += 1
+                else:
+                    node = e[i] if act == 5 else r[i]
+                    counts[5] += child_ptr[node + 1] - child_ptr[node]
 
 
 @_jit
@@ -1003,21 +1027,26 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
 
 
 @_jit
-def _opens_emitter(ri, ei, bad_e, bad_r, is_leaf, radius):
-    """Whether a failing link (ri, ei) opens its emitter (else its
-    receiver): the larger of the nodes that are over budget and can open,
-    never a leaf."""
-    size_e = -1.0 if (is_leaf[ei] or bad_e <= 1.0) else radius[ei]
-    size_r = -1.0 if (is_leaf[ri] or bad_r <= 1.0) else radius[ri]
-    return not is_leaf[ei] and (size_e >= size_r or is_leaf[ri])
+def _action(ri, ei, bad_e, bad_r, cubature, leaf_r, leaf_e, radius_r, radius_e, n_leaves):
+    """A candidate's part in its refinement round: the run of ``links.RUNS``
+    it joins (0-3 far, 4 near, for a leaf pair that fails), or, failing, 5
+    if it opens its emitter and 6 its receiver: the larger of the nodes that
+    are over budget and can open, never a leaf."""
+    if bad_e <= 1.0 and bad_r <= 1.0:
+        return 2 * (ri < n_leaves) + cubature
+    if leaf_r and leaf_e:
+        return 4
+    size_e = -1.0 if (leaf_e or bad_e <= 1.0) else radius_e
+    size_r = -1.0 if (leaf_r or bad_r <= 1.0) else radius_r
+    return 5 if (not leaf_e and (size_e >= size_r or leaf_r)) else 6
 
 
 @_jit
-def _open_node(ri, ei, bad_e, bad_r, is_leaf, radius, child_ptr, children, next_r, next_e, at):
-    """The candidates a failing link (ri, ei) opens (``_opens_emitter``),
-    written into ``next_r``, ``next_e`` from ``at``; returns the offset
-    after them."""
-    if _opens_emitter(ri, ei, bad_e, bad_r, is_leaf, radius):
+def _open_node(ri, ei, act, child_ptr, children, next_r, next_e, at):
+    """The candidates a failing link (ri, ei) opens (``_action`` ``act``: 5,
+    its emitter; 6, its receiver), written into ``next_r``, ``next_e`` from
+    ``at``; returns the offset after them."""
+    if act == 5:
         for j in range(child_ptr[ei], child_ptr[ei + 1]):
             next_r[at], next_e[at] = ri, children[j]
             at += 1
@@ -1029,71 +1058,64 @@ def _open_node(ri, ei, bad_e, bad_r, is_leaf, radius, child_ptr, children, next_
 
 
 @_jit
-def round_counts(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, n_leaves, first, last, counts):
-    """Into ``counts`` (6,): how many of the candidates [first, last) of a
-    ``links.refine`` round the oracle accepts into each run of far links
-    (``links.RUNS``: cluster or leaf receiver, point or 7-point emitter),
-    how many become near links, and how many candidates they open for the
-    next round (``round_write``)."""
+def round_counts(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, n_leaves, first, last, counts, action):
+    """Into ``action`` (k,) int8 each candidate's part in its ``links.refine``
+    round (``_action``) and into ``counts`` (6,): how many of the candidates
+    [first, last) join each run of far links (``links.RUNS``: cluster or
+    leaf receiver, point or 7-point emitter), how many become near links,
+    and how many candidates they open for the next round (``round_write``).
+    (``link_badness`` does the same for the default oracle.)"""
     for j in range(6):
         counts[j] = 0
     for i in range(first, last):
         ri, ei = r[i], e[i]
-        if bad_e[i] <= 1.0 and bad_r[i] <= 1.0:
-            counts[2 * (ri < n_leaves) + cubature[i]] += 1
-        elif is_leaf[ri] and is_leaf[ei]:
-            counts[4] += 1
+        act = _action(ri, ei, bad_e[i], bad_r[i], cubature[i], is_leaf[ri], is_leaf[ei], radius[ri], radius[ei],
+                      n_leaves)  # fmt: skip
+        action[i] = act
+        if act < 5:
+            counts[act] += 1
         else:
-            node = ei if _opens_emitter(ri, ei, bad_e[i], bad_r[i], is_leaf, radius) else ri
+            node = ei if act == 5 else ri
             counts[5] += child_ptr[node + 1] - child_ptr[node]
 
 
 # fmt: off
 @_jit
-def round_write(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, first, last, at, far, far_c,
-                near, next_r, next_e):
+def round_write(r, e, action, child_ptr, children, first, last, at, far, far_c, near, next_r, next_e):
 # fmt: on
     """One round of ``links.refine`` after the oracle's test, for candidates
     [first, last), written from offsets ``at`` (3,) (``round_counts``, plus
     where the round's far and near links start in ``far`` (k, 2) and
     ``near`` (j, 2)): the accepted links (and their cubature), the leaf pairs
-    that become near links, and the next round's candidates
-    (``_opens_emitter``)."""
+    that become near links, and the next round's candidates (each
+    candidate's ``action``: ``_action``)."""
     a, b, c = at[0], at[1], at[2]
     for i in range(first, last):
-        ri, ei = r[i], e[i]
-        if bad_e[i] <= 1.0 and bad_r[i] <= 1.0:
-            far[a, 0], far[a, 1], far_c[a] = ri, ei, cubature[i]
+        ri, ei, act = r[i], e[i], action[i]
+        if act < 4:
+            far[a, 0], far[a, 1], far_c[a] = ri, ei, act % 2 == 1
             a += 1
-            continue
-        if is_leaf[ri] and is_leaf[ei]:
+        elif act == 4:
             near[b, 0], near[b, 1] = ri, ei
             b += 1
-            continue
-        c = _open_node(ri, ei, bad_e[i], bad_r[i], is_leaf, radius, child_ptr, children, next_r, next_e, c)
+        else:
+            c = _open_node(ri, ei, act, child_ptr, children, next_r, next_e, c)
 
 
-# fmt: off
 @_jit
-def round_write_runs(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, n_leaves, first, last, at,
-                     recv, emit, next_r, next_e):
-# fmt: on
+def round_write_runs(r, e, action, child_ptr, children, first, last, at, recv, emit, next_r, next_e):
     """``round_write`` with the accepted links written straight into their
     runs (``links.RUNS``) from offsets ``at`` (6,) (five runs, then the next
     round's candidates): the round's ``links.arrange`` without its sort,
     for links that are used once (on-the-fly mode)."""
     nxt = at[5]
     for i in range(first, last):
-        ri, ei = r[i], e[i]
-        if bad_e[i] <= 1.0 and bad_r[i] <= 1.0:
-            run = 2 * (ri < n_leaves) + cubature[i]
-        elif is_leaf[ri] and is_leaf[ei]:
-            run = 4
+        ri, ei, act = r[i], e[i], action[i]
+        if act < 5:
+            recv[at[act]], emit[at[act]] = ri, ei
+            at[act] += 1
         else:
-            nxt = _open_node(ri, ei, bad_e[i], bad_r[i], is_leaf, radius, child_ptr, children, next_r, next_e, nxt)
-            continue
-        recv[at[run]], emit[at[run]] = ri, ei
-        at[run] += 1
+            nxt = _open_node(ri, ei, act, child_ptr, children, next_r, next_e, nxt)
 
 
 def _room(buffers, rows):
@@ -1104,13 +1126,13 @@ def _room(buffers, rows):
         buf.resize((rows, *buf.shape[1:]), refcheck=False)
 
 
-def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, counts, size, links):
+def refine_round(r, e, action, child_ptr, children, counts, size, links):
     """``round_write`` over all candidates of a round, shared between
     threads, from the ``round_counts`` of each ``size`` of them (``counts``
-    (pieces, 6)): far (receivers, emitters, cubature) and near (receivers,
-    emitters) links appended to ``links`` = (far (k, 2), cubature (k,), near
-    (j, 2)), arrays that own their data (grown in place), and the next
-    round's (receivers, emitters) returned."""
+    (pieces, 6), and each candidate's ``action``): far (receivers, emitters,
+    cubature) and near (receivers, emitters) links appended to ``links`` =
+    (far (k, 2), cubature (k,), near (j, 2)), arrays that own their data
+    (grown in place), and the next round's (receivers, emitters) returned."""
     k = r.shape[0]
     counts = np.stack([counts[:, :4].sum(axis=1), counts[:, 4], counts[:, 5]], axis=1)
     at = np.cumsum(counts, axis=0) - counts
@@ -1122,16 +1144,15 @@ def refine_round(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, child
     at[:, 0] += used_far
     at[:, 1] += used_near
     next_r, next_e = np.empty(n_next, r.dtype), np.empty(n_next, r.dtype)
-    args = (r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children)
 
     def part(lo, hi):
-        round_write(*args, lo, hi, at[lo // size], far, far_c, near, next_r, next_e)
+        round_write(r, e, action, child_ptr, children, lo, hi, at[lo // size], far, far_c, near, next_r, next_e)
 
     parallel_map(part, k, size)
     return next_r, next_e
 
 
-def refine_round_runs(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, n_leaves, counts, size):
+def refine_round_runs(r, e, action, child_ptr, children, counts, size):
     """``round_write_runs`` over all candidates of a round, shared between
     threads (``refine_round``'s ``counts``): the round's links as receivers,
     emitters (k,) in runs and the runs' bounds (6,) (``links.arrange``'s
@@ -1144,10 +1165,9 @@ def refine_round_runs(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, 
     at[:, :5] += bounds[:5]
     recv, emit = np.empty(bounds[5], r.dtype), np.empty(bounds[5], r.dtype)
     next_r, next_e = np.empty(total[5], r.dtype), np.empty(total[5], r.dtype)
-    args = (r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, children, n_leaves)
 
     def part(lo, hi):
-        round_write_runs(*args, lo, hi, at[lo // size], recv, emit, next_r, next_e)
+        round_write_runs(r, e, action, child_ptr, children, lo, hi, at[lo // size], recv, emit, next_r, next_e)
 
     parallel_map(part, k, size)
     return (recv, emit, bounds), (next_r, next_e)

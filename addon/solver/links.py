@@ -287,19 +287,16 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
     while r_cand.size:
         tested += r_cand.size
         if compiled.ENABLED:
-            args = (is_leaf, geom.radius, tree.child_ptr, tree.children)
             size = compiled.piece_size(r_cand.size)
             counts = np.zeros((-(-r_cand.size // size), 6), np.int64)
-            rounds = (args, tree.n_leaves, counts, size)
-            bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle, rounds)
+            action = np.empty(r_cand.size, np.int8)
+            rounds = (tree, geom.radius, action, counts, size)
+            link_badness(single, is_leaf, r_cand, e_cand, material, oracle, rounds)
+            args = (r_cand, e_cand, action, tree.child_ptr, tree.children, counts, size)
             if consume is None:
-                r_cand, e_cand = compiled.refine_round(
-                    r_cand, e_cand, bad_e, bad_r, cubature, *args, counts, size, links
-                )
+                r_cand, e_cand = compiled.refine_round(*args, links)
             else:
-                arranged, (r_cand, e_cand) = compiled.refine_round_runs(
-                    r_cand, e_cand, bad_e, bad_r, cubature, *args, tree.n_leaves, counts, size
-                )
+                arranged, (r_cand, e_cand) = compiled.refine_round_runs(*args)
                 consume(_without_coefficients(*arranged, by_receiver=False))
             continue
         bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
@@ -337,18 +334,24 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
     """``_link_badness`` in blocks small enough for the temporaries to stay
     in cache, in single precision: the oracle compares estimates with
     budgets, which need no more (and it runs twice as fast). With the
-    compiled kernels, ``round_counts`` (tree arrays, leaves, counts, piece
-    size) also has each block count its refinement round
-    (``compiled.round_counts``) while its links are in cache."""
+    compiled kernels, ``round_counts`` (the tree, its nodes' radii in double
+    precision, an ``action`` (k,) int8 and ``counts`` (pieces, 6) to fill,
+    the piece size) also has each piece decide and count its candidates'
+    parts in their refinement round (``compiled.round_counts``) while its
+    links are in cache."""
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
     geom = oracle_geometry(geom, oracle)
-
-    (leaf, radius, child_ptr, _), n_leaves, counts, size = round_counts or ((None,) * 4, None, None, None)
+    if round_counts is None:
+        tree, radius64, action, counts, size = None, np.empty(0), np.empty(0, np.int8), np.zeros((1, 6), np.int64), None
+        n_leaves, child_ptr = 0, np.zeros(1, np.int64)
+    else:
+        tree, radius64, action, counts, size = round_counts
+        n_leaves, child_ptr = tree.n_leaves, tree.child_ptr
 
     def count(lo, hi):
-        args = (r, e, bad_e, bad_r, cubature, leaf, radius, child_ptr, n_leaves)
-        compiled.round_counts(*args, lo, hi, counts[lo // size])
+        args = (r, e, bad_e, bad_r, cubature, is_leaf, radius64, child_ptr, n_leaves)
+        compiled.round_counts(*args, lo, hi, counts[lo // size], action)
 
     if compiled.ENABLED and isinstance(oracle, Oracle):
         m = material
@@ -360,10 +363,9 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
         def part(lo, hi):
             compiled.link_badness(
                 geom.centroid, geom.normal, geom.radius, geom.area, geom.normal_spread, is_leaf, r[lo:hi], e[lo:hi],
-                *constants, *scalars, bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi],
+                *constants, *scalars, bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi], n_leaves, radius64, child_ptr,
+                action[lo:hi] if action.size else action, counts[lo // size if size else 0],
             )  # fmt: skip
-            if round_counts is not None:
-                count(lo, hi)
 
         compiled.parallel_map(part, k, size)
         return bad_e, bad_r, cubature

@@ -335,7 +335,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     import sys
     from pathlib import Path
 
-    used = ["link_badness", "round_counts", "round_write", "round_write_runs", "arrange", "far_coefficients",
+    used = ["link_badness", "round_write", "round_write_runs", "arrange", "far_coefficients",
             "form_factor", "gather", "push_down", "staleness", "turn_gradients", "face_frames", "point_scale",
             "project_perspective", "rasterize_depth", "shadow_visibility", "light_sum", "pull_up",
             "scatter_columns"]  # fmt: skip
