@@ -298,6 +298,7 @@ def _quad(M, a0, a1, a2, b0, b1, b2):
 # vector conversion of doubles to 64-bit integers).
 _LN2_HI64, _LN2_LO64, _EXP_MAX64 = 6.93147180369123816490e-01, 1.90821492927058770002e-10, 708.0
 _TWO52_BIAS = 4503599627370496.0 + 1023.0
+_INV_FACTORIAL = np.array([1.0 / math.factorial(n) for n in range(12)])
 _SAMPLES = 128
 
 
@@ -313,8 +314,6 @@ def _exp64_parts(x):
         p = p * t + _INV_FACTORIAL[n]
     return p, k + _TWO52_BIAS
 
-
-_INV_FACTORIAL = np.array([1.0 / math.factorial(n) for n in range(12)])
 
 
 @_jit
@@ -608,6 +607,8 @@ def _edge(lo, hi, beta, log_tol, expo, c, cut, g_form, p0, p1, p2, p3, margin):
 
 _PAIRS = 16
 _SQRT2, _TAN_PI8, _TINY64, _HUGE64 = math.sqrt(2.0), math.sqrt(2.0) - 1.0, 2.3e-308, 1.7e308
+_INV_ODD = np.array([1.0 / (2 * i + 1) for i in range(9)])
+_ATAN_SERIES = np.array([(-1.0) ** i / (2 * i + 1) for i in range(11)])
 
 
 @_jit
@@ -652,9 +653,6 @@ def _log_into(x, out, bits, n):
         out[j] = value if (x[j] > _TINY64 and x[j] < _HUGE64) else np.nan
 
 
-_INV_ODD = np.array([1.0 / (2 * i + 1) for i in range(9)])
-_ATAN_SERIES = np.array([(-1.0) ** i / (2 * i + 1) for i in range(11)])
-
 
 @_jit
 def _atan2_into(y, x, out, n):
@@ -681,13 +679,13 @@ def _atan2_into(y, x, out, n):
 
 
 @_jit
-def _series_block(n, R, t1, Lk, h, sigma, s_far, area, tol, max_terms, work, D, x_in, x_out, bits, value):
+def _series_block(n, R, t1, Lk, h, sigma, s_far, area, tol, max_terms, work, D, x_in, bits, value):
     """``form_factor._series_form`` for ``n`` poles at once (without their
     ``z``), into ``value`` (n,); NaN where more than ``max_terms`` terms
     would be needed. Per pole (lane j): ``R``, ``t1``, ``Lk`` (3, lanes)
     per edge, ``h``, ``sigma``, ``s_far``, ``area`` (lanes,). ``work``
-    (31, lanes), ``D`` (max_terms + 2, lanes), ``x_in``, ``x_out`` (lanes,)
-    and ``bits`` (2, lanes) int64 are scratch.
+    (28, lanes), ``D`` (max_terms + 2, lanes), ``x_in`` (lanes,) and
+    ``bits`` (2, lanes) int64 are scratch.
 
     Lanes run side by side, each step one loop over them that writes one
     or two arrays (more, and the compiler's checks that they do not overlap
@@ -699,10 +697,10 @@ def _series_block(n, R, t1, Lk, h, sigma, s_far, area, tol, max_terms, work, D, 
     # Rows: 0-2 the pole's distance to each edge's first vertex, 3-5 the
     # logarithms of the edges' ratios, then per-lane values.
     S = work
-    oy, ox, omega, ex, bound, term, N = work[9], work[10], work[11], work[12], work[13], work[14], work[15]
-    q, pa, pb, a2, Sa2, Sb2, tb = work[16], work[17], work[18], work[19], work[20], work[21], work[22]
-    total, p_odd, p_even, coef, h2 = work[23], work[24], work[25], work[26], work[27]
-    q_other, pa_other, pb_other = work[28], work[29], work[30]
+    oy, ox, omega, ex, bound, term, N = work[6], work[7], work[8], work[9], work[10], work[11], work[12]
+    q, pa, pb, a2, Sa2, Sb2, tb = work[13], work[14], work[15], work[16], work[17], work[18], work[19]
+    total, p_odd, p_even, coef, h2 = work[20], work[21], work[22], work[23], work[24]
+    q_other, pa_other, pb_other = work[25], work[26], work[27]
     for j in range(n):
         h2[j] = h[j] * h[j]
     for j in range(n):
@@ -911,9 +909,9 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     lane_rho2, lane_diam, lane_value = np.empty(lanes), np.empty(lanes), np.empty(lanes)
     lane_inside = np.empty(lanes, np.bool_)
     lane_pair, lane_pole = np.empty(lanes, np.int64), np.empty(lanes, np.int64)
-    work = np.empty((31, lanes))
+    work = np.empty((28, lanes))
     D_s = np.empty((series_max_terms + 2, lanes))
-    x_in, x_out, bits = np.empty(lanes), np.empty(lanes), np.empty((2, lanes), np.int64)
+    x_in, bits = np.empty(lanes), np.empty((2, lanes), np.int64)
     k_pairs = tri_index.shape[0]
     for first in range(0, k_pairs, _PAIRS):
         n_pairs = min(_PAIRS, k_pairs - first)
@@ -1011,7 +1009,7 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                                             decay_cutoff, margin)  # fmt: skip
         if n:
             _series_block(n, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol, series_max_terms,
-                          work, D_s, x_in, x_out, bits, lane_value)  # fmt: skip
+                          work, D_s, x_in, bits, lane_value)  # fmt: skip
         for j in range(n):
             ib, p = lane_pair[j], lane_pole[j]
             if lane_value[j] == lane_value[j]:

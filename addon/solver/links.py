@@ -337,14 +337,16 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
     compiled kernels, ``round_counts`` (the tree, its nodes' radii in double
     precision, an ``action`` (k,) int8 and ``counts`` (pieces, 6) to fill,
     the piece size) also has each piece decide and count its candidates'
-    parts in their refinement round (``compiled.round_counts``) while its
-    links are in cache."""
+    parts in their refinement round (in ``compiled.link_badness``'s pass, or
+    ``compiled.round_counts`` after the solid-angle oracle) while its links
+    are in cache."""
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
     geom = oracle_geometry(geom, oracle)
     if round_counts is None:
-        tree, radius64, action, counts, size = None, np.empty(0), np.empty(0, np.int8), np.zeros((1, 6), np.int64), None
-        n_leaves, child_ptr = 0, np.zeros(1, np.int64)
+        # No round to decide: an empty ``action`` tells the kernel so.
+        n_leaves, child_ptr, radius64, action, size = 0, np.zeros(1, np.int64), np.empty(0), np.empty(0, np.int8), None
+        counts = np.zeros((1, 6), np.int64)
     else:
         tree, radius64, action, counts, size = round_counts
         n_leaves, child_ptr = tree.n_leaves, tree.child_ptr

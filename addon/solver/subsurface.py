@@ -223,10 +223,11 @@ class SubsurfaceSolver:
                 out = lk.far_coefficients(
                     self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, run < 2, out
                 )
-            if not whole and compiled.ENABLED:
-                compiled.scatter_columns(store, at, out)
-            elif not whole:
-                store[:, :, at] = out
+            if not whole:
+                if compiled.ENABLED:
+                    compiled.scatter_columns(store, at, out)
+                else:
+                    store[:, :, at] = out
             seconds[run == 4] += time.perf_counter() - t
         return seconds
 
@@ -283,8 +284,8 @@ class SubsurfaceSolver:
         if not self._moved and scores is not None and all(scores.get(id(p), (None,))[0] is p for p in parts):
             # Nothing moved since the last solve, which kept its scores.
             return self._relink_scored(parts, [scores[id(p)][1] for p in parts], E_node)
-        motion = history.motion(self.geom, self.material)
-        motion = (motion, lk.motion_reach(motion, self.material))
+        rows = history.motion(self.geom, self.material)
+        motion = (rows, lk.motion_reach(rows, self.material))
         if self.update_budget is None:
             # Every 64th link first: a whole-mesh deformation goes straight
             # to a new link set, without scoring every link.
