@@ -377,7 +377,7 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
                     wq[j] = area[b]
                     M = second_moment[b]
                 d0, d1, d2 = y0 - centroid[a, 0], y1 - centroid[a, 1], y2 - centroid[a, 2]
-                D0[j], D1[j], D2[j], N0[j], N1[j], N2[j], Nn[j] = d0, d1, d2, a0, a1, a2, Nn_i
+                Nn[j] = Nn_i
                 dd[j] = d0 * d0 + d1 * d1 + d2 * d2
                 dN[j] = d0 * a0 + d1 * a1 + d2 * a2
                 dn[j] = d0 * n0 + d1 * n1 + d2 * n2
@@ -385,6 +385,7 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
                     DMD[j], DMN[j], NMN[j] = _moment_terms(M, d0, d1, d2, a0, a1, a2)
                     trM[j] = M[0] + M[1] + M[2]
                 if gradients:
+                    D0[j], D1[j], D2[j], N0[j], N1[j], N2[j] = d0, d1, d2, a0, a1, a2
                     Mr = second_moment[a]
                     DrD[j], DrN[j], NrN[j] = _moment_terms(Mr, d0, d1, d2, a0, a1, a2)
                     trMr[j] = Mr[0] + Mr[1] + Mr[2]
@@ -397,6 +398,18 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
             for j in range(m):
                 two_bits[j] = two_bits[j] << 52
             val_p, u_p = val[p], u[p]
+            if not gradients:
+                # Leaf receivers: no gradients, and no moment terms of their own.
+                for j in range(m):
+                    inv = 1.0 / s_p[j]
+                    ss = sg * s_p[j]
+                    ex = mantissa[j] * two[j] * zp
+                    inv3 = inv * inv * inv
+                    f1 = -ex * (3.0 + ss * (3.0 + ss)) * inv3 * inv
+                    f2 = ex * (12.0 + ss * (12.0 + ss * (5.0 + ss))) * inv3 * inv * inv
+                    wMw = (DMD[j] - 2.0 * c * DMN[j] + c * c * NMN[j]) * (inv * inv)
+                    val_p[j] = wq[j] * (ex * (1.0 + ss) * inv3 + 0.5 * (f2 * wMw + f1 * inv * (trM[j] - wMw)))
+                continue
             for j in range(m):
                 inv = 1.0 / s_p[j]
                 ss = sg * s_p[j]
@@ -413,6 +426,11 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
         for ch in range(3):
             sc, c1, c2 = scale[ch], offset[ch], offset[ch + 3]
             v1, v2, u1, u2 = val[ch], val[ch + 3], u[ch], u[ch + 3]
+            if nq == 1 and not gradients:
+                row = out[0, ch]
+                for i in range(n_links):
+                    row[lo + i] = sc * (v1[i] + v2[i])
+                continue
             for i in range(n_links):
                 value, U1, U2, DU0, DU1, DU2, DV0, DV1, DV2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
                 for j in range(i * nq, i * nq + nq):
@@ -605,7 +623,7 @@ def _edge(lo, hi, beta, log_tol, expo, c, cut, g_form, p0, p1, p2, p3, margin):
     return total, lo, min(hi, -cut), max(lo, cut), hi
 
 
-_PAIRS = 16
+_PAIRS = 32
 _SQRT2, _TAN_PI8, _TINY64, _HUGE64 = math.sqrt(2.0), math.sqrt(2.0) - 1.0, 2.3e-308, 1.7e308
 _INV_ODD = np.array([1.0 / (2 * i + 1) for i in range(9)])
 _ATAN_SERIES = np.array([(-1.0) ** i / (2 * i + 1) for i in range(11)])
@@ -676,6 +694,19 @@ def _atan2_into(y, x, out, n):
             out[j] = 0.5 * math.pi - base if x[j] >= 0.0 else 0.5 * math.pi + base
         else:
             out[j] = base if x[j] > 0.0 else math.pi - base
+
+
+@_jit
+def _seven_points(n, s, sigma, weight, x, ex, out, bits):
+    """``out[:n] = weight * dipole.pole_term(s, 1, sigma)`` (each (n,)),
+    vectorised: the points of the near poles that take the 7-point rule,
+    side by side (``x``, ``ex`` (n,) and ``bits`` (2, n) int64 scratch)."""
+    for j in range(n):
+        x[j] = sigma[j] * s[j]
+    _exp_into(x, ex, bits, n)
+    for j in range(n):
+        inv = 1.0 / s[j]
+        out[j] = weight[j] * (1.0 + x[j]) * ex[j] * (inv * inv * inv)
 
 
 @_jit
@@ -888,9 +919,10 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     degenerate leaves', taken as +z), mm, into ``out`` (3, k).
 
     Pairs go in blocks of ``_PAIRS``: each pole is decided and, if it takes
-    the 7-point rule or the quadrature, computed at once; the poles that
-    take the series form (most) wait for the block's end and run side by
-    side (``_series_block``); a series that fails takes the quadrature."""
+    the quadrature, computed at once; the poles that take the 7-point rule
+    (their points' distances) and those that take the series form (most)
+    wait for the block's end and run side by side (``_seven_points``,
+    ``_series_block``); a series that fails takes the quadrature."""
     lanes = 6 * _PAIRS
     V = np.empty((3, 3))
     E = np.empty((3, 3))
@@ -911,11 +943,15 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     lane_pair, lane_pole = np.empty(lanes, np.int64), np.empty(lanes, np.int64)
     work = np.empty((28, lanes))
     D_s = np.empty((series_max_terms + 2, lanes))
-    x_in, bits = np.empty(lanes), np.empty((2, lanes), np.int64)
+    x_in, bits = np.empty(lanes), np.empty((2, 7 * lanes), np.int64)
+    seven_pair, seven_pole = np.empty(lanes, np.int64), np.empty(lanes, np.int64)
+    by_point = np.empty((6, 7 * lanes))
+    point_s, point_sg, point_w, point_x, point_ex, point_v = by_point[0], by_point[1], by_point[2], by_point[3], \
+        by_point[4], by_point[5]
     k_pairs = tri_index.shape[0]
     for first in range(0, k_pairs, _PAIRS):
         n_pairs = min(_PAIRS, k_pairs - first)
-        n = 0
+        n = n7 = 0
         for ib in range(n_pairs):
             i = first + ib
             t, o = tri_index[i], point_index[i]
@@ -984,7 +1020,6 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                 far = 0.5 * (eta + sg * diam)
                 far3 = far * far * far
                 if 0.1 * far3 * far3 <= tol:
-                    total = 0.0
                     for q in range(7):
                         ba, bb = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
                         bc = 1.0 - ba - bb
@@ -992,9 +1027,11 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                         q1 = ba * V[0, 1] + bb * V[1, 1] + bc * V[2, 1] - x1
                         q2 = ba * V[0, 2] + bb * V[1, 2] + bc * V[2, 2] - x2
                         s2 = q0 * q0 + q1 * q1 + q2 * q2 - 2.0 * c * (q0 * N0 + q1 * N1 + q2 * N2) + c * c
-                        s2 += h * h - h_true * h_true
-                        total += TRIANGLE_W[q] * _pole_term(math.sqrt(s2), zp, sg)
-                    I[ib, p] = area * total
+                        at = 7 * n7 + q
+                        point_s[at] = math.sqrt(s2 + h * h - h_true * h_true)
+                        point_sg[at], point_w[at] = sg, area * TRIANGLE_W[q] * zp
+                    seven_pair[n7], seven_pole[n7] = ib, p
+                    n7 += 1
                     continue
                 s_far = math.sqrt(far2 + h * h)
                 if sg * s_far <= series_max_u:
@@ -1007,6 +1044,13 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                     continue
                 I[ib, p] = _pole_quadrature(R, t1, Lk, h, inside, rho2, diam, area, sg, zp, tol, growth,
                                             decay_cutoff, margin)  # fmt: skip
+        if n7:
+            _seven_points(7 * n7, point_s, point_sg, point_w, point_x, point_ex, point_v, bits)
+            for j in range(n7):
+                total = 0.0
+                for q in range(7 * j, 7 * j + 7):
+                    total += point_v[q]
+                I[seven_pair[j], seven_pole[j]] = total
         if n:
             _series_block(n, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol, series_max_terms,
                           work, D_s, x_in, bits, lane_value)  # fmt: skip
