@@ -710,10 +710,12 @@ def _seven_points(n, s, sigma, weight, x, ex, out, bits):
 
 
 @_jit
-def _series_block(n, R, t1, Lk, h, sigma, s_far, area, tol, max_terms, work, D, x_in, bits, value):
-    """``form_factor._series_form`` for ``n`` poles at once (without their
-    ``z``), into ``value`` (n,); NaN where more than ``max_terms`` terms
-    would be needed. Per pole (lane j): ``R``, ``t1``, ``Lk`` (3, lanes)
+def _series_block(n, use, R, t1, Lk, h, sigma, s_far, area, tol, max_terms, work, D, x_in, bits, value):
+    """``form_factor._series_form`` for the poles of ``n`` lanes where
+    ``use`` (lanes,) is 1 (without their ``z``), into ``value`` (n,); NaN
+    where more than ``max_terms`` terms would be needed; other lanes' values
+    are of no use (they count for none of the block's terms). Per pole
+    (lane j): ``R``, ``t1``, ``Lk`` (3, lanes)
     per edge, ``h``, ``sigma``, ``s_far``, ``area`` (lanes,). ``work``
     (28, lanes), ``D`` (max_terms + 2, lanes), ``x_in`` (lanes,) and
     ``bits`` (2, lanes) int64 are scratch.
@@ -771,7 +773,7 @@ def _series_block(n, R, t1, Lk, h, sigma, s_far, area, tol, max_terms, work, D, 
         u = sigma[j] * s_far[j]
         term[j] = 0.5 * u * u
     for j in range(n):
-        N[j] = max_terms + 1.0
+        N[j] = max_terms + 1.0 if use[j] > 0.0 else 2.0
     for m in range(3, max_terms + 2):
         step = (m - 1) / (m * (m - 2))
         left = 0
@@ -918,29 +920,33 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     with normal ``normals[point_index[i]]`` (rows that are not unit, such as
     degenerate leaves', taken as +z), mm, into ``out`` (3, k).
 
-    Pairs go in blocks of ``_PAIRS``: each pole is decided and, if it takes
-    the quadrature, computed at once; the poles that take the 7-point rule
-    (their points' distances) and those that take the series form (most)
-    wait for the block's end and run side by side (``_seven_points``,
-    ``_series_block``); a series that fails takes the quadrature."""
-    lanes = 6 * _PAIRS
+    Pairs go in blocks of ``_PAIRS``. Each pair's geometry is set up one pair
+    at a time; then each pole's distances and choice of method are loops of
+    plain arithmetic over the block's pairs, which vectorise, into lanes at
+    fixed places (pole p of the block's pair ib at ``p * _PAIRS + ib``). The
+    poles that take the 7-point rule (their points' distances) and those
+    that take the series form (most) then run side by side
+    (``_seven_points``; ``_series_block``, which leaves out the other
+    lanes); the others take the quadrature, or a point sample for a
+    degenerate triangle; a series that fails takes the quadrature."""
+    P = _PAIRS
+    lanes = 6 * P
     V = np.empty((3, 3))
     E = np.empty((3, 3))
     u = np.empty((3, 3))
     m_in = np.empty((3, 3))
     Lk = np.empty(3)
-    R0 = np.empty(3)
-    RN = np.empty(3)
-    T0 = np.empty(3)
-    TN = np.empty(3)
-    R = np.empty(3)
-    t1 = np.empty(3)
-    I = np.empty((_PAIRS, 6))
-    lane_R, lane_t1, lane_L = np.empty((3, lanes)), np.empty((3, lanes)), np.empty((3, lanes))
-    lane_h, lane_sg, lane_far, lane_area = np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes)
-    lane_rho2, lane_diam, lane_value = np.empty(lanes), np.empty(lanes), np.empty(lanes)
-    lane_inside = np.empty(lanes, np.bool_)
-    lane_pair, lane_pole = np.empty(lanes, np.int64), np.empty(lanes, np.int64)
+    # Per pair: the edges' offsets and directions against the receiver's
+    # centroid and normal (R0, RN, T0, TN), the plane's (H0, HN), the edges'
+    # lengths, diameter, area, whether degenerate (1.0), and the normal.
+    pair = np.zeros((23, P))
+    p_R0, p_RN, p_T0, p_TN, p_L = pair[0:3], pair[3:6], pair[6:9], pair[9:12], pair[12:15]
+    p_H0, p_HN, p_diam, p_area, p_deg, p_N = pair[15], pair[16], pair[17], pair[18], pair[19], pair[20:23]
+    I = np.empty((P, 6))
+    lane_R, lane_t1, lane_L = np.zeros((3, lanes)), np.zeros((3, lanes)), np.zeros((3, lanes))
+    lane = np.zeros((8, lanes))
+    lane_h, lane_sg, lane_far, lane_area = lane[0], lane[1], lane[2], lane[3]
+    lane_rho2, lane_method, lane_use, lane_value = lane[4], lane[5], lane[6], lane[7]
     work = np.empty((28, lanes))
     D_s = np.empty((series_max_terms + 2, lanes))
     x_in, bits = np.empty(lanes), np.empty((2, 7 * lanes), np.int64)
@@ -948,10 +954,12 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     by_point = np.empty((6, 7 * lanes))
     point_s, point_sg, point_w, point_x, point_ex, point_v = by_point[0], by_point[1], by_point[2], by_point[3], \
         by_point[4], by_point[5]
+    for p in range(6):
+        for ib in range(P):
+            lane_sg[p * P + ib] = sigma[p]
     k_pairs = tri_index.shape[0]
-    for first in range(0, k_pairs, _PAIRS):
-        n_pairs = min(_PAIRS, k_pairs - first)
-        n = n7 = 0
+    for first in range(0, k_pairs, P):
+        n_pairs = min(P, k_pairs - first)
         for ib in range(n_pairs):
             i = first + ib
             t, o = tri_index[i], point_index[i]
@@ -962,6 +970,7 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                 N0, N1, N2 = N0 / length, N1 / length, N2 / length
             else:
                 N0, N1, N2 = 0.0, 0.0, 1.0
+            p_N[0, ib], p_N[1, ib], p_N[2, ib] = N0, N1, N2
             for k in range(3):
                 for j in range(3):
                     V[k, j] = triangles[t, k, j]
@@ -975,7 +984,7 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
             area2 = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
             diam = max(Lk[0], Lk[1], Lk[2])
             deg = area2 <= degenerate_ratio * diam * diam or diam == 0.0
-            area = 0.5 * area2
+            p_diam[ib], p_area[ib], p_deg[ib] = diam, 0.5 * area2, 1.0 if deg else 0.0
             if not deg:
                 c0, c1, c2 = c0 / area2, c1 / area2, c2 / area2
             for k in range(3):
@@ -986,64 +995,92 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                 m_in[k, 1] = c2 * u[k, 0] - c0 * u[k, 2]
                 m_in[k, 2] = c0 * u[k, 1] - c1 * u[k, 0]
                 w0, w1, w2 = V[k, 0] - x0, V[k, 1] - x1, V[k, 2] - x2
-                R0[k] = -(m_in[k, 0] * w0 + m_in[k, 1] * w1 + m_in[k, 2] * w2)
-                RN[k] = m_in[k, 0] * N0 + m_in[k, 1] * N1 + m_in[k, 2] * N2
-                T0[k] = u[k, 0] * w0 + u[k, 1] * w1 + u[k, 2] * w2
-                TN[k] = -(u[k, 0] * N0 + u[k, 1] * N1 + u[k, 2] * N2)
-            H0 = -(c0 * (V[0, 0] - x0) + c1 * (V[0, 1] - x1) + c2 * (V[0, 2] - x2))
-            HN = c0 * N0 + c1 * N1 + c2 * N2
-            for p in range(6):
-                c, zp, sg = offset[p], z[p], sigma[p]
-                if deg:
-                    d0 = (V[0, 0] + V[1, 0] + V[2, 0]) / 3.0 - (x0 + c * N0)
-                    d1 = (V[0, 1] + V[1, 1] + V[2, 1]) / 3.0 - (x1 + c * N1)
-                    d2 = (V[0, 2] + V[1, 2] + V[2, 2]) / 3.0 - (x2 + c * N2)
-                    s = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), clearance * zp)
-                    I[ib, p] = area * _pole_term(s, zp, sg)
+                p_R0[k, ib] = -(m_in[k, 0] * w0 + m_in[k, 1] * w1 + m_in[k, 2] * w2)
+                p_RN[k, ib] = m_in[k, 0] * N0 + m_in[k, 1] * N1 + m_in[k, 2] * N2
+                p_T0[k, ib] = u[k, 0] * w0 + u[k, 1] * w1 + u[k, 2] * w2
+                p_TN[k, ib] = -(u[k, 0] * N0 + u[k, 1] * N1 + u[k, 2] * N2)
+                p_L[k, ib] = Lk[k]
+            p_H0[ib] = -(c0 * (V[0, 0] - x0) + c1 * (V[0, 1] - x1) + c2 * (V[0, 2] - x2))
+            p_HN[ib] = c0 * N0 + c1 * N1 + c2 * N2
+        for p in range(6):
+            c, sg, floor_h = offset[p], sigma[p], clearance * z[p]
+            lo, hi = p * P, p * P + n_pairs
+            h_l, area_l, far_l, rho2_l, method_l, use_l = lane_h[lo:hi], lane_area[lo:hi], lane_far[lo:hi], \
+                lane_rho2[lo:hi], lane_method[lo:hi], lane_use[lo:hi]
+            for ib in range(n_pairs):
+                h_l[ib] = max(abs(p_H0[ib] + p_HN[ib] * c), floor_h)
+            for ib in range(n_pairs):
+                area_l[ib] = p_area[ib]
+            for k in range(3):
+                Rk, Tk, Lkk, R0k, RNk, T0k, TNk, Lp = lane_R[k, lo:hi], lane_t1[k, lo:hi], lane_L[k, lo:hi], \
+                    p_R0[k], p_RN[k], p_T0[k], p_TN[k], p_L[k]
+                for ib in range(n_pairs):
+                    Rk[ib] = R0k[ib] + RNk[ib] * c
+                for ib in range(n_pairs):
+                    Tk[ib] = T0k[ib] + TNk[ib] * c
+                for ib in range(n_pairs):
+                    Lkk[ib] = Lp[ib]
+            R_0, R_1, R_2 = lane_R[0, lo:hi], lane_R[1, lo:hi], lane_R[2, lo:hi]
+            T_0, T_1, T_2 = lane_t1[0, lo:hi], lane_t1[1, lo:hi], lane_t1[2, lo:hi]
+            L_0, L_1, L_2 = lane_L[0, lo:hi], lane_L[1, lo:hi], lane_L[2, lo:hi]
+            for ib in range(n_pairs):
+                r0, r1, r2, s0, s1, s2 = R_0[ib], R_1[ib], R_2[ib], T_0[ib], T_1[ib], T_2[ib]
+                n0 = min(max(s0, 0.0), s0 + L_0[ib])
+                n1 = min(max(s1, 0.0), s1 + L_1[ib])
+                n2 = min(max(s2, 0.0), s2 + L_2[ib])
+                closest = min(r0 * r0 + n0 * n0, min(r1 * r1 + n1 * n1, r2 * r2 + n2 * n2))
+                rho2_l[ib] = 0.0 if ((r0 >= 0.0) & (r1 >= 0.0) & (r2 >= 0.0)) else closest
+            for ib in range(n_pairs):
+                r0, r1, r2, s0, s1, s2 = R_0[ib], R_1[ib], R_2[ib], T_0[ib], T_1[ib], T_2[ib]
+                far2 = max(r0 * r0 + s0 * s0, max(r1 * r1 + s1 * s1, r2 * r2 + s2 * s2))
+                far_l[ib] = math.sqrt(far2 + h_l[ib] * h_l[ib])
+            # 0 the series form, 1 the 7-point rule, 2 the quadrature, 3 a point (degenerate).
+            for ib in range(n_pairs):
+                diam = p_diam[ib]
+                spread = 0.5 * (diam / math.sqrt(rho2_l[ib] + h_l[ib] * h_l[ib]) + sg * diam)
+                spread3 = spread * spread * spread
+                rule = 1.0 if 0.1 * spread3 * spread3 <= tol else (0.0 if sg * far_l[ib] <= series_max_u else 2.0)
+                method_l[ib] = 3.0 if p_deg[ib] > 0.0 else rule
+            for ib in range(n_pairs):
+                use_l[ib] = 1.0 if method_l[ib] == 0.0 else 0.0
+            for ib in range(n_pairs, P):
+                lane_use[lo + ib] = 0.0
+        n7 = 0
+        for p in range(6):
+            c, zp, sg = offset[p], z[p], sigma[p]
+            for ib in range(n_pairs):
+                j = p * P + ib
+                rule = lane_method[j]
+                if rule == 0.0:
                     continue
-                h_true = H0 + HN * c
-                h = max(abs(h_true), clearance * zp)
-                inside = True
-                rho2 = np.inf
-                far2 = 0.0
-                for k in range(3):
-                    R[k] = R0[k] + RN[k] * c
-                    t1[k] = T0[k] + TN[k] * c
-                    inside = inside and R[k] >= 0.0
-                    tn = min(max(t1[k], 0.0), t1[k] + Lk[k])
-                    rho2 = min(rho2, R[k] * R[k] + tn * tn)
-                    far2 = max(far2, R[k] * R[k] + t1[k] * t1[k])
-                if inside:
-                    rho2 = 0.0
-                s_near = math.sqrt(rho2 + h * h)
-                eta = diam / s_near
-                far = 0.5 * (eta + sg * diam)
-                far3 = far * far * far
-                if 0.1 * far3 * far3 <= tol:
+                t, o = tri_index[first + ib], point_index[first + ib]
+                x0, x1, x2 = points[o, 0], points[o, 1], points[o, 2]
+                N0, N1, N2 = p_N[0, ib], p_N[1, ib], p_N[2, ib]
+                if rule == 3.0:
+                    d0 = (triangles[t, 0, 0] + triangles[t, 1, 0] + triangles[t, 2, 0]) / 3.0 - (x0 + c * N0)
+                    d1 = (triangles[t, 0, 1] + triangles[t, 1, 1] + triangles[t, 2, 1]) / 3.0 - (x1 + c * N1)
+                    d2 = (triangles[t, 0, 2] + triangles[t, 1, 2] + triangles[t, 2, 2]) / 3.0 - (x2 + c * N2)
+                    s = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), clearance * zp)
+                    I[ib, p] = p_area[ib] * _pole_term(s, zp, sg)
+                elif rule == 1.0:
+                    h, h_true = lane_h[j], p_H0[ib] + p_HN[ib] * c
                     for q in range(7):
                         ba, bb = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
                         bc = 1.0 - ba - bb
-                        q0 = ba * V[0, 0] + bb * V[1, 0] + bc * V[2, 0] - x0
-                        q1 = ba * V[0, 1] + bb * V[1, 1] + bc * V[2, 1] - x1
-                        q2 = ba * V[0, 2] + bb * V[1, 2] + bc * V[2, 2] - x2
+                        q0 = ba * triangles[t, 0, 0] + bb * triangles[t, 1, 0] + bc * triangles[t, 2, 0] - x0
+                        q1 = ba * triangles[t, 0, 1] + bb * triangles[t, 1, 1] + bc * triangles[t, 2, 1] - x1
+                        q2 = ba * triangles[t, 0, 2] + bb * triangles[t, 1, 2] + bc * triangles[t, 2, 2] - x2
                         s2 = q0 * q0 + q1 * q1 + q2 * q2 - 2.0 * c * (q0 * N0 + q1 * N1 + q2 * N2) + c * c
                         at = 7 * n7 + q
                         point_s[at] = math.sqrt(s2 + h * h - h_true * h_true)
-                        point_sg[at], point_w[at] = sg, area * TRIANGLE_W[q] * zp
+                        point_sg[at], point_w[at] = sg, p_area[ib] * TRIANGLE_W[q] * zp
                     seven_pair[n7], seven_pole[n7] = ib, p
                     n7 += 1
-                    continue
-                s_far = math.sqrt(far2 + h * h)
-                if sg * s_far <= series_max_u:
-                    for k in range(3):
-                        lane_R[k, n], lane_t1[k, n], lane_L[k, n] = R[k], t1[k], Lk[k]
-                    lane_h[n], lane_sg[n], lane_far[n], lane_area[n] = h, sg, s_far, area
-                    lane_rho2[n], lane_diam[n], lane_inside[n] = rho2, diam, inside
-                    lane_pair[n], lane_pole[n] = ib, p
-                    n += 1
-                    continue
-                I[ib, p] = _pole_quadrature(R, t1, Lk, h, inside, rho2, diam, area, sg, zp, tol, growth,
-                                            decay_cutoff, margin)  # fmt: skip
+                else:
+                    inside = lane_R[0, j] >= 0.0 and lane_R[1, j] >= 0.0 and lane_R[2, j] >= 0.0
+                    I[ib, p] = _pole_quadrature(lane_R[:, j], lane_t1[:, j], lane_L[:, j], lane_h[j], inside,
+                                                lane_rho2[j], p_diam[ib], p_area[ib], sg, zp, tol, growth,
+                                                decay_cutoff, margin)  # fmt: skip
         if n7:
             _seven_points(7 * n7, point_s, point_sg, point_w, point_x, point_ex, point_v, bits)
             for j in range(n7):
@@ -1051,20 +1088,24 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                 for q in range(7 * j, 7 * j + 7):
                     total += point_v[q]
                 I[seven_pair[j], seven_pole[j]] = total
-        if n:
-            _series_block(n, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol, series_max_terms,
-                          work, D_s, x_in, bits, lane_value)  # fmt: skip
-        for j in range(n):
-            ib, p = lane_pair[j], lane_pole[j]
-            if lane_value[j] == lane_value[j]:
-                I[ib, p] = z[p] * lane_value[j]
-            else:
-                I[ib, p] = _pole_quadrature(lane_R[:, j], lane_t1[:, j], lane_L[:, j], lane_h[j], lane_inside[j],
-                                            lane_rho2[j], lane_diam[j], lane_area[j], lane_sg[j], z[p], tol, growth,
-                                            decay_cutoff, margin)  # fmt: skip
-        for ib in range(n_pairs):
-            for ch in range(3):
-                out[ch, first + ib] = scale[ch] * (I[ib, ch] + I[ib, ch + 3])
+        _series_block(lanes, lane_use, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol,
+                      series_max_terms, work, D_s, x_in, bits, lane_value)  # fmt: skip
+        for p in range(6):
+            for ib in range(n_pairs):
+                j = p * P + ib
+                if lane_use[j] == 0.0:
+                    continue
+                if lane_value[j] == lane_value[j]:
+                    I[ib, p] = z[p] * lane_value[j]
+                else:
+                    inside = lane_R[0, j] >= 0.0 and lane_R[1, j] >= 0.0 and lane_R[2, j] >= 0.0
+                    I[ib, p] = _pole_quadrature(lane_R[:, j], lane_t1[:, j], lane_L[:, j], lane_h[j], inside,
+                                                lane_rho2[j], p_diam[ib], p_area[ib], sigma[p], z[p], tol, growth,
+                                                decay_cutoff, margin)  # fmt: skip
+        for ch in range(3):
+            sc, row = scale[ch], out[ch]
+            for ib in range(n_pairs):
+                row[first + ib] = sc * (I[ib, ch] + I[ib, ch + 3])
     return out
 
 

@@ -30,6 +30,9 @@ MODES = ("render", "incremental", "on-the-fly")
 _MAX_PARTS = 8
 # Rows of node geometry the incremental mode keeps (``links.History``).
 _HISTORY_ROWS = 16
+# Growth of the link set by re-tests in place (which refine, never
+# coarsen) beyond which an unbudgeted update links from scratch.
+_REGROWTH = 1.1
 HIERARCHIES = ("auto", "clusters", "subdivision")
 
 
@@ -155,6 +158,8 @@ class SubsurfaceSolver:
         self._history = None  # node geometry the kept coefficients were computed at
         self._moved = False
         self._deferred = 0  # stale links an update budget left for later solves
+        self._linked = 0  # links made by the last link from scratch (``_link``)
+        self._linked_vertices = None  # and the vertices it was made for
         self._scores = None  # their staleness, by part (``_relink_scored``)
         self._link_stats = {}
         self._geometry_seconds = 0.0
@@ -201,7 +206,9 @@ class SubsurfaceSolver:
         kc = int(links.bounds[2])
         for run in range(len(lk.RUNS)):
             lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
-            whole = redo is None or bool(redo[lo:hi].all())
+            # A run whose live links are all redone is computed whole, in
+            # place, its dead links zeroed again after.
+            whole = redo is None or bool((redo[lo:hi] | links.dead[lo:hi]).all())
             idx = slice(lo, hi) if whole else lo + np.flatnonzero(redo[lo:hi])
             r, e = links.recv[idx], links.emit[idx]
             if r.size == 0:
@@ -228,6 +235,8 @@ class SubsurfaceSolver:
                     compiled.scatter_columns(store, at, out)
                 else:
                     store[:, :, at] = out
+            elif redo is not None and links.dead[lo:hi].any():
+                links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
             seconds[run == 4] += time.perf_counter() - t
         return seconds
 
@@ -262,6 +271,7 @@ class SubsurfaceSolver:
         links, tested, t_refine = self._refine()
         seconds = self._coefficients(links)
         self._link_stats = self._stats([links], tested, t_refine, seconds, links.count, links.count)
+        self._linked, self._linked_vertices = links.count, self.vertices.copy()
         return [links]
 
     def _relink(self, parts, E_node):
@@ -271,10 +281,12 @@ class SubsurfaceSolver:
         change them by more than a tenth of the tolerance
         (``links.staleness``, ``_staleness``); kept links to cluster
         receivers turn their gradients with their ends
-        (``links.turn_gradients``). When more than half are stale (and
-        there is no ``update_budget``), the links are made again from
-        scratch (matching the old set to keep the rest measured no faster);
-        otherwise only the stale links are re-tested (``_relink_stale``)."""
+        (``links.turn_gradients``). Only the stale links are re-tested
+        (``_relink_stale``); when most are (a whole-mesh deformation), all
+        are, without scoring them, unless the geometry is back where the
+        links were made from scratch (they are made again). Without an ``update_budget``, a link set
+        grown by more than ``_REGROWTH`` since it was made is made again from
+        scratch (which also coarsens)."""
         if len(parts) > _MAX_PARTS:
             parts = _merge(parts)
         history = self._history
@@ -287,8 +299,10 @@ class SubsurfaceSolver:
         rows = history.motion(self.geom, self.material)
         motion = (rows, lk.motion_reach(rows, self.material))
         if self.update_budget is None:
-            # Every 64th link first: a whole-mesh deformation goes straight
-            # to a new link set, without scoring every link.
+            if sum(p.count for p in parts) > _REGROWTH * self._linked:
+                return self._link()
+            # Every 64th link first: a whole-mesh deformation re-tests every
+            # link, without scoring them all.
             sample = []
             for p in parts:
                 every = np.arange(0, p.recv.shape[0], 64)
@@ -298,7 +312,12 @@ class SubsurfaceSolver:
                 for p, i in zip(parts, sample, strict=True)
             )
             if hits > 0.6 * sum(i.size for i in sample):
-                return self._link()
+                if np.array_equal(self.vertices, self._linked_vertices):
+                    # Back at the geometry the links were made for (an undo,
+                    # an animation's first frame again): those links, not
+                    # the ones refined since, so that B is what it was.
+                    return self._link()
+                return self._relink_scored(parts, [np.where(p.dead, 0.0, 2.0 * limit) for p in parts], E_node)
         score = [self._staleness(p, motion, limit) for p in parts]
         if self._moved:
             # Kept links to cluster receivers turn their gradients with their
@@ -317,9 +336,7 @@ class SubsurfaceSolver:
         history = self._history
         limit = self._stale_limit
         stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
-        n_stale, n_live = sum(int(m.sum()) for m in stale), sum(p.count for p in parts)
-        if self.update_budget is None and n_stale > 0.5 * n_live:
-            return self._link()
+        n_stale = sum(int(m.sum()) for m in stale)
         # Without a budget every stale link is recomputed, deferred ones included.
         self._deferred = 0
         if self.update_budget is not None:
@@ -413,8 +430,11 @@ class SubsurfaceSolver:
             tested += idx.size
             bad_e, bad_r, cubature = lk.link_badness(single, is_leaf, r, e, self.material, self.oracle)
             ok = (bad_e <= 1.0) & (bad_r <= 1.0)
-            run = np.searchsorted(p.bounds, idx, side="right") - 1
-            same = ok & (cubature == (run % 2 == 1))
+            # The cubature runs (1 and 3) of the sorted ``idx``.
+            cuts = np.searchsorted(idx, p.bounds)
+            in_cubature = np.zeros(idx.size, dtype=bool)
+            in_cubature[cuts[1] : cuts[2]] = in_cubature[cuts[3] : cuts[4]] = True
+            same = ok & (cubature == in_cubature)
             restart.append(np.stack([r[~ok], e[~ok]], axis=1))
             switch.append(np.stack([r[ok & ~same], e[ok & ~same]], axis=1))
             switch_cubature.append(cubature[ok & ~same])

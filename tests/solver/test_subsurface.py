@@ -4,7 +4,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from addon.solver import MODES, Material, SubsurfaceSolver, brute_force_radiosity, compiled
+from addon.solver import MODES, Material, SubsurfaceSolver, brute_force_radiosity, compiled, subsurface
 from addon.solver.io_mesh import read_mesh
 from addon.solver.subsurface import _MAX_PARTS
 
@@ -201,6 +201,49 @@ def test_incremental_relinks_only_stale_links_after_a_local_deformation():
     # At most _MAX_PARTS + 1 parts, then merged into two (plus the new one).
     top = parts.index(max(parts))
     assert max(parts) == _MAX_PARTS + 1 and top < len(parts) - 1 and parts[top + 1] <= 3, parts
+
+
+def test_a_whole_mesh_deformation_retests_the_links_in_place(monkeypatch):
+    """Every link goes stale under a wobble of the whole mesh: each is
+    re-tested where it is (about as many oracle tests as links, against
+    twice as many for a traversal from the root), recomputed, and refined
+    where the oracle now fails; the answer is that of a from-scratch solve
+    on the same tree. Links that could now be coarser stay fine, so the set
+    only grows, and beyond ``_REGROWTH`` it is made again from scratch; back
+    at the geometry the links were made for, they are made again, and B is
+    what it was."""
+    v, f = ball(3)
+    m = Material.preset("marble")
+    E = sun(v, f)
+    s = SubsurfaceSolver(v, f, m, mode="incremental")
+    first = s.face_radiosity(E)
+    fresh, full = s.stats["links"], s.stats["tested"]
+
+    def wobbled(k):
+        return v + 0.5 * np.sin((v - v.mean(axis=0))[:, [1, 2, 0]] / 12.0 + 0.3 * k)
+
+    counts = []
+    for k in range(1, 5):
+        s.update_geometry(wobbled(k))
+        B = s.face_radiosity(E)
+        assert s.stats["recomputed"] == s.stats["links"]
+        assert s.stats["tested"] < 0.6 * full
+        counts.append(s.stats["links"])
+        assert np.max(np.abs(B - _same_tree(s, wobbled(k), E)) / B) < 0.01
+    assert fresh <= counts[0] <= counts[-1] < 1.1 * fresh, (fresh, counts)
+    s.update_geometry(v.copy())
+    np.testing.assert_allclose(s.face_radiosity(E), first, rtol=1e-5)
+    assert s.stats["parts"] == 1 and s.stats["tested"] == full and s.stats["links"] == fresh
+    for k in range(1, 3):
+        s.update_geometry(wobbled(k))
+        s.face_radiosity(E)
+    grown = s.stats["links"]
+    assert grown > fresh
+    monkeypatch.setattr(subsurface, "_REGROWTH", 0.99 * grown / fresh)
+    s.update_geometry(wobbled(3))
+    R = s.face_radiosity(E)
+    assert s.stats["parts"] == 1 and s.stats["tested"] > 0.9 * full
+    np.testing.assert_allclose(R, _same_tree(s, wobbled(3), E), rtol=1e-5)
 
 
 def test_incremental_stays_with_a_pose_that_keeps_bending():
