@@ -285,13 +285,6 @@ def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z
                     counts[5] += child_ptr[node + 1] - child_ptr[node]
 
 
-@_jit
-def _quad(M, a0, a1, a2, b0, b1, b2):
-    """a.M.b for a symmetric M (xx, yy, zz, xy, xz, yz)."""
-    return (a0 * (M[0] * b0 + M[3] * b1 + M[4] * b2) + a1 * (M[3] * b0 + M[1] * b1 + M[5] * b2)
-            + a2 * (M[4] * b0 + M[5] * b1 + M[2] * b2))
-
-
 # ``_exp64_parts``: as ``_exp_parts``, in double precision (Taylor's series
 # to degree 12 on |t| <= ln 2 / 2: within 2e-16), the power of two made by
 # adding 2^52 + 1023 (its bits then hold the biased exponent: AVX2 has no
@@ -317,9 +310,11 @@ def _exp64_parts(x):
 
 
 @_jit
-def _moment_terms(M, d0, d1, d2, a0, a1, a2):
-    """D.M.D, D.M.N and N.M.N for a symmetric M (xx, yy, zz, xy, xz, yz)."""
-    m0, m1, m2, m3, m4, m5 = M[0], M[1], M[2], M[3], M[4], M[5]
+def _moment_terms(M, row, d0, d1, d2, a0, a1, a2):
+    """D.M.D, D.M.N and N.M.N for the symmetric ``M[row]`` (xx, yy, zz, xy,
+    xz, yz). The array and its row, not a view of the row (far links
+    without gradients 51-53 against 47-49 ns on one thread)."""
+    m0, m1, m2, m3, m4, m5 = M[row, 0], M[row, 1], M[row, 2], M[row, 3], M[row, 4], M[row, 5]
     Md0, Md1, Md2 = m0 * d0 + m3 * d1 + m4 * d2, m3 * d0 + m1 * d1 + m5 * d2, m4 * d0 + m5 * d1 + m2 * d2
     Ma0, Ma1, Ma2 = m0 * a0 + m3 * a1 + m4 * a2, m3 * a0 + m1 * a1 + m5 * a2, m4 * a0 + m5 * a1 + m2 * a2
     return d0 * Md0 + d1 * Md1 + d2 * Md2, d0 * Ma0 + d1 * Ma1 + d2 * Ma2, a0 * Ma0 + a1 * Ma1 + a2 * Ma2
@@ -375,20 +370,18 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
                 else:
                     y0, y1, y2 = centroid[b, 0], centroid[b, 1], centroid[b, 2]
                     wq[j] = area[b]
-                    M = second_moment[b]
                 d0, d1, d2 = y0 - centroid[a, 0], y1 - centroid[a, 1], y2 - centroid[a, 2]
                 Nn[j] = Nn_i
                 dd[j] = d0 * d0 + d1 * d1 + d2 * d2
                 dN[j] = d0 * a0 + d1 * a1 + d2 * a2
                 dn[j] = d0 * n0 + d1 * n1 + d2 * n2
                 if not cubature:
-                    DMD[j], DMN[j], NMN[j] = _moment_terms(M, d0, d1, d2, a0, a1, a2)
-                    trM[j] = M[0] + M[1] + M[2]
+                    DMD[j], DMN[j], NMN[j] = _moment_terms(second_moment, b, d0, d1, d2, a0, a1, a2)
+                    trM[j] = second_moment[b, 0] + second_moment[b, 1] + second_moment[b, 2]
                 if gradients:
                     D0[j], D1[j], D2[j], N0[j], N1[j], N2[j] = d0, d1, d2, a0, a1, a2
-                    Mr = second_moment[a]
-                    DrD[j], DrN[j], NrN[j] = _moment_terms(Mr, d0, d1, d2, a0, a1, a2)
-                    trMr[j] = Mr[0] + Mr[1] + Mr[2]
+                    DrD[j], DrN[j], NrN[j] = _moment_terms(second_moment, a, d0, d1, d2, a0, a1, a2)
+                    trMr[j] = second_moment[a, 0] + second_moment[a, 1] + second_moment[a, 2]
         for p in range(6):
             c, zp, sg, cl2 = offset[p], z[p], sigma[p], clear2[p]
             for j in range(m):
@@ -1125,22 +1118,6 @@ def _action(ri, ei, bad_e, bad_r, cubature, leaf_r, leaf_e, radius_r, radius_e, 
 
 
 @_jit
-def _open_node(ri, ei, act, child_ptr, children, next_r, next_e, at):
-    """The candidates a failing link (ri, ei) opens (``_action`` ``act``: 5,
-    its emitter; 6, its receiver), written into ``next_r``, ``next_e`` from
-    ``at``; returns the offset after them."""
-    if act == 5:
-        for j in range(child_ptr[ei], child_ptr[ei + 1]):
-            next_r[at], next_e[at] = ri, children[j]
-            at += 1
-    else:
-        for j in range(child_ptr[ri], child_ptr[ri + 1]):
-            next_r[at], next_e[at] = children[j], ei
-            at += 1
-    return at
-
-
-@_jit
 def round_counts(r, e, bad_e, bad_r, cubature, is_leaf, radius, child_ptr, n_leaves, first, last, counts, action):
     """Into ``action`` (k,) int8 each candidate's part in its ``links.refine``
     round (``_action``) and into ``counts`` (6,): how many of the candidates
@@ -1178,11 +1155,17 @@ def round_write(r, e, action, child_ptr, children, first, last, at, far, far_c, 
         if act < 4:
             far[a, 0], far[a, 1], far_c[a] = ri, ei, act % 2 == 1
             a += 1
-        elif act == 4:
+        elif act == 5:
+            for j in range(child_ptr[ei], child_ptr[ei + 1]):
+                next_r[c], next_e[c] = ri, children[j]
+                c += 1
+        elif act == 6:
+            for j in range(child_ptr[ri], child_ptr[ri + 1]):
+                next_r[c], next_e[c] = children[j], ei
+                c += 1
+        else:
             near[b, 0], near[b, 1] = ri, ei
             b += 1
-        else:
-            c = _open_node(ri, ei, act, child_ptr, children, next_r, next_e, c)
 
 
 @_jit
@@ -1190,15 +1173,38 @@ def round_write_runs(r, e, action, child_ptr, children, first, last, at, recv, e
     """``round_write`` with the accepted links written straight into their
     runs (``links.RUNS``) from offsets ``at`` (6,) (five runs, then the next
     round's candidates): the round's ``links.arrange`` without its sort,
-    for links that are used once (on-the-fly mode)."""
-    nxt = at[5]
+    for links that are used once (on-the-fly mode).
+
+    The offsets are kept in locals and the opened node's children written
+    in line (through an array and a helper they were 40% slower: 13.2
+    against 8.0 ns a candidate on one thread), the common cases first."""
+    a0, a1, a2, a3, a4, nxt = at[0], at[1], at[2], at[3], at[4], at[5]
     for i in range(first, last):
         ri, ei, act = r[i], e[i], action[i]
-        if act < 5:
-            recv[at[act]], emit[at[act]] = ri, ei
-            at[act] += 1
+        if act == 2:
+            recv[a2], emit[a2] = ri, ei
+            a2 += 1
+        elif act == 5:
+            for j in range(child_ptr[ei], child_ptr[ei + 1]):
+                next_r[nxt], next_e[nxt] = ri, children[j]
+                nxt += 1
+        elif act == 6:
+            for j in range(child_ptr[ri], child_ptr[ri + 1]):
+                next_r[nxt], next_e[nxt] = children[j], ei
+                nxt += 1
+        elif act == 0:
+            recv[a0], emit[a0] = ri, ei
+            a0 += 1
+        elif act == 4:
+            recv[a4], emit[a4] = ri, ei
+            a4 += 1
+        elif act == 1:
+            recv[a1], emit[a1] = ri, ei
+            a1 += 1
         else:
-            nxt = _open_node(ri, ei, act, child_ptr, children, next_r, next_e, nxt)
+            recv[a3], emit[a3] = ri, ei
+            a3 += 1
+    at[0], at[1], at[2], at[3], at[4], at[5] = a0, a1, a2, a3, a4, nxt
 
 
 def _room(buffers, rows):
@@ -1387,40 +1393,54 @@ def priority(idx, score, recv, emit, kc, cluster_coef, leaf_coef, E_node, B_node
 
 
 @_jit
-def _shape_change(corners, at_now, hist, at_then, c_now, c_then, u1, u0):
+def _shape_change(corners, at_now, hist, at_then, now, a, then, ta):
     """``links._corner_change`` for one near link: the largest change of its
     emitter corners' distances and heights from the receiver, and of its
-    edges. ``c_now``, ``c_then`` (7,): the receiver's components; ``u1``,
-    ``u0`` (3, 3) scratch."""
+    edges; the corners ``corners[:, at_now]`` now and ``hist[:, at_then]``
+    then, the receiver's components ``now[:, a]`` and ``then[:, ta]``, in
+    scalars (``_rigid``)."""
+    F = np.float64
+    x0, x1, x2, n0, n1, n2 = F(now[0, a]), F(now[1, a]), F(now[2, a]), F(now[3, a]), F(now[4, a]), F(now[5, a])
+    y0, y1, y2, m0, m1, m2 = F(then[0, ta]), F(then[1, ta]), F(then[2, ta]), F(then[3, ta]), F(then[4, ta]), \
+        F(then[5, ta])
+    p00, p01, p02 = corners[0, at_now] - x0, corners[1, at_now] - x1, corners[2, at_now] - x2
+    p10, p11, p12 = corners[3, at_now] - x0, corners[4, at_now] - x1, corners[5, at_now] - x2
+    p20, p21, p22 = corners[6, at_now] - x0, corners[7, at_now] - x1, corners[8, at_now] - x2
+    q00, q01, q02 = hist[0, at_then] - y0, hist[1, at_then] - y1, hist[2, at_then] - y2
+    q10, q11, q12 = hist[3, at_then] - y0, hist[4, at_then] - y1, hist[5, at_then] - y2
+    q20, q21, q22 = hist[6, at_then] - y0, hist[7, at_then] - y1, hist[8, at_then] - y2
     worst = 0.0
     for j in range(3):
-        for i in range(3):
-            u1[j, i] = corners[3 * j + i, at_now] - c_now[i]
-            u0[j, i] = hist[3 * j + i, at_then] - c_then[i]
-    for j in range(3):
-        k = (j + 1) % 3
-        d1 = math.sqrt(u1[j, 0] ** 2 + u1[j, 1] ** 2 + u1[j, 2] ** 2)
-        d0 = math.sqrt(u0[j, 0] ** 2 + u0[j, 1] ** 2 + u0[j, 2] ** 2)
-        g1 = math.sqrt((u1[k, 0] - u1[j, 0]) ** 2 + (u1[k, 1] - u1[j, 1]) ** 2 + (u1[k, 2] - u1[j, 2]) ** 2)
-        g0 = math.sqrt((u0[k, 0] - u0[j, 0]) ** 2 + (u0[k, 1] - u0[j, 1]) ** 2 + (u0[k, 2] - u0[j, 2]) ** 2)
-        h1 = c_now[3] * u1[j, 0] + c_now[4] * u1[j, 1] + c_now[5] * u1[j, 2]
-        h0 = c_then[3] * u0[j, 0] + c_then[4] * u0[j, 1] + c_then[5] * u0[j, 2]
+        # Corner j and the next one, now (a, b) and then (c, e).
+        if j == 0:
+            a0, a1, a2, b0, b1, b2, c0, c1, c2, e0, e1, e2 = p00, p01, p02, p10, p11, p12, q00, q01, q02, q10, q11, q12
+        elif j == 1:
+            a0, a1, a2, b0, b1, b2, c0, c1, c2, e0, e1, e2 = p10, p11, p12, p20, p21, p22, q10, q11, q12, q20, q21, q22
+        else:
+            a0, a1, a2, b0, b1, b2, c0, c1, c2, e0, e1, e2 = p20, p21, p22, p00, p01, p02, q20, q21, q22, q00, q01, q02
+        d1 = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        d0 = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        g1 = math.sqrt((b0 - a0) ** 2 + (b1 - a1) ** 2 + (b2 - a2) ** 2)
+        g0 = math.sqrt((e0 - c0) ** 2 + (e1 - c1) ** 2 + (e2 - c2) ** 2)
+        h1 = n0 * a0 + n1 * a1 + n2 * a2
+        h0 = m0 * c0 + m1 * c1 + m2 * c2
         worst = max(worst, abs(d1 - d0), abs(g1 - g0), abs(h1 - h0))
     return worst
 
 
 @_jit
-def _invariants(x, y, inv, at):
-    """Into ``inv[at:at + 6]``: what a rigid motion of two nodes keeps (their
-    distance, each normal against their offset, the normals against each
-    other, and their radii), from their components x, y (7,)."""
-    d0, d1, d2 = x[0] - y[0], x[1] - y[1], x[2] - y[2]
-    inv[at] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-    inv[at + 1] = x[3] * d0 + x[4] * d1 + x[5] * d2
-    inv[at + 2] = y[3] * d0 + y[4] * d1 + y[5] * d2
-    inv[at + 3] = x[3] * y[3] + x[4] * y[4] + x[5] * y[5]
-    inv[at + 4] = x[6]
-    inv[at + 5] = y[6]
+def _rigid(x0, x1, x2, m0, m1, m2, y0, y1, y2, n0, n1, n2):
+    """What a rigid motion of two nodes keeps, in double precision: their
+    distance, each normal against their offset and the normals against each
+    other, from their centroids x, y and normals m, n. Scalars, not rows
+    copied into arrays: with ``_shape_change``'s, 108.5 against 97.1 ms of
+    staleness on one thread for a Suzanne pose."""
+    F = np.float64
+    x0, x1, x2, m0, m1, m2, y0, y1, y2, n0, n1, n2 = F(x0), F(x1), F(x2), F(m0), F(m1), F(m2), F(y0), F(y1), F(y2), \
+        F(n0), F(n1), F(n2)
+    d0, d1, d2 = x0 - y0, x1 - y1, x2 - y2
+    return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), m0 * d0 + m1 * d1 + m2 * d2, n0 * d0 + n1 * d1 + n2 * d2, \
+        m0 * n0 + m1 * n1 + m2 * n2
 
 
 # fmt: off
@@ -1437,12 +1457,6 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
     node components (``links.components``); ``corners`` (9, L),
     ``hist_corners`` (9, rows L): leaf triangles."""
     n, L = radius.shape[0], corners.shape[1]
-    c_now = np.empty(7)
-    c_then = np.empty(7)
-    o_now = np.empty(7)
-    o_then = np.empty(7)
-    inv = np.empty(12)
-    u1, u0 = np.empty((3, 3)), np.empty((3, 3))
     for i in range(r.shape[0]):
         a, b = r[i], e[i]
         score = reach[a] + reach[b]
@@ -1456,16 +1470,19 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
                 score = (3.0 / max(d, radius[a] + radius[b] + z_r) + sigma) * m
             if score > limit:
                 at = position[i] if position.shape[0] else first + i
-                for j in range(7):
-                    c_now[j], c_then[j] = now[j, a], then[j, row * n + a]
-                    o_now[j], o_then[j] = now[j, b], then[j, row * n + b]
-                _invariants(c_now, o_now, inv, 0)
-                _invariants(c_then, o_then, inv, 6)
-                scale = max(inv[0], inv[4] + inv[5] + z_r)
-                m = abs(inv[0] - inv[6]) + abs(inv[4] - inv[10]) + abs(inv[5] - inv[11])
-                m += z_v * ((abs(inv[1] - inv[7]) + abs(inv[2] - inv[8])) / scale + abs(inv[3] - inv[9]))
+                ta, tb = row * n + a, row * n + b
+                dist1, pa1, pb1, nn1 = _rigid(now[0, a], now[1, a], now[2, a], now[3, a], now[4, a], now[5, a],
+                                              now[0, b], now[1, b], now[2, b], now[3, b], now[4, b], now[5, b])
+                dist0, pa0, pb0, nn0 = _rigid(then[0, ta], then[1, ta], then[2, ta], then[3, ta], then[4, ta],
+                                              then[5, ta], then[0, tb], then[1, tb], then[2, tb], then[3, tb],
+                                              then[4, tb], then[5, tb])  # fmt: skip
+                ra1, rb1 = np.float64(now[6, a]), np.float64(now[6, b])
+                ra0, rb0 = np.float64(then[6, ta]), np.float64(then[6, tb])
+                scale = max(dist1, ra1 + rb1 + z_r)
+                m = abs(dist1 - dist0) + abs(ra1 - ra0) + abs(rb1 - rb0)
+                m += z_v * ((abs(pa1 - pa0) + abs(pb1 - pb0)) / scale + abs(nn1 - nn0))
                 if at >= near_from:
-                    m += _shape_change(corners, b, hist_corners, row * L + b, c_now, c_then, u1, u0)
+                    m += _shape_change(corners, b, hist_corners, row * L + b, now, a, then, ta)
                 score = (3.0 / scale + sigma) * m
         out[i] = score
     return out
