@@ -90,8 +90,7 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
     deformation, render (a new irradiance). Also links and memory."""
     kw = {} if tolerance is None else {"tolerance": tolerance}
     out = {}
-    w = wobble(v, 0.0)
-    w2 = wobble(v, 0.3)
+    w, w2, w3 = wobble(v, 0.0), wobble(v, 0.3), wobble(v, 0.6)
     if "on-the-fly" in modes:
         s = SubsurfaceSolver(v, f, material, mode="on-the-fly", **kw)
         t = time.perf_counter()
@@ -104,10 +103,14 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
         out["peak_MB"] = tracemalloc.get_traced_memory()[1] / 1e6
         tracemalloc.stop()
     if "incremental" in modes:
+        # The wobble's second frame is timed, as the pose's (the first after
+        # a link from scratch read 40-90 ms more at 32K: docs/design.md, Modes).
         s = SubsurfaceSolver(w, f, material, mode="incremental", **kw)
         s.face_radiosity(E)
-        t = time.perf_counter()
         s.update_geometry(w2)
+        s.face_radiosity(E)
+        t = time.perf_counter()
+        s.update_geometry(w3)
         s.face_radiosity(E)
         out["incremental"] = time.perf_counter() - t
         out["incremental_recomputed"] = s.stats["recomputed"] / max(s.stats["links"], 1)
@@ -158,8 +161,8 @@ def main():
     out("## Hierarchical solver: marble, objects 10 cm across, default tolerance")
     out()
     out("Light: a sun plus 10% sky, per face. Errors of per-face B against `brute_force_radiosity` (all faces up")
-    out("to 8K triangles, else 300 random receivers). Incremental: one frame of a whole-mesh wobble (every vertex")
-    out("moves up to 0.5 mm); incremental, pose: the second frame of a bend of the mesh's last 15% along its")
+    out("to 8K triangles, else 300 random receivers). Incremental: the second frame of a whole-mesh wobble (every")
+    out("vertex moves up to 0.5 mm); incremental, pose: the second frame of a bend of the mesh's last 15% along its")
     out("longest axis (0.6 mm more at the tip); render: a new irradiance. Memory: the link set, and the peak")
     out(f"traced by tracemalloc during an on-the-fly solve. Kernels: {kernels}, timed after a warm-up solve")
     out("(`warm_up`: compilation is not timed).")

@@ -154,6 +154,11 @@ _TENTH, _FIFTH, _INV720, _TINY, _HALF = _F(0.1), _F(0.2), _F(1.0 / 720.0), _F(1e
 _LOG2E, _LN2_HI, _LN2_LO, _EXP_MAX = _F(1.44269504088896341), _F(0.693359375), _F(-2.12194440e-4), _F(87.0)
 _EXP_P = tuple(_F(c) for c in (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2,
                                1.6666665459e-1, 5.0000001201e-1))  # fmt: skip
+_FIVE, _TWELVE = _F(5.0), _F(12.0)
+# Far coefficients take exp(-x) as zero beyond this: their products with the
+# kernel's powers of 1/s would be subnormal in single precision (each a slow
+# microcode assist), and exp(-60) is 1e-26.
+_FAR_EXP_CUT = _F(60.0)
 _BLOCK = 256
 
 
@@ -334,20 +339,22 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
     Blocks of emitter samples (a link's centroid, or its seven points): the
     products each sample shares between the poles are read into contiguous
     arrays first, then each pole is plain arithmetic over the block
-    (``_exp64_parts`` for its exponential), which vectorises: 51-73 against
+    (``_exp_parts`` for its exponential), which vectorises: 51-73 against
     135-190 ns a link on one thread (docs/design.md, "Compiled kernels").
-    Each channel's gradients come from three sums over its two poles, as in
-    ``links._sampled``."""
+    The poles' arithmetic is single precision, as the coefficients' store:
+    twice the lanes of double, and far links to leaf receivers 166 against
+    90 ns (within 2.5e-6 of the numpy code). Each channel's gradients come
+    from three sums over its two poles, as in ``links._sampled``."""
     nq = 7 if cubature else 1
     per_block = _SAMPLES // nq
-    geo = np.zeros((19, _SAMPLES))
+    geo = np.zeros((19, _SAMPLES), np.float32)
     D0, D1, D2, dd, dN, dn, Nn, wq, N0, N1, N2 = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], \
         geo[8], geo[9], geo[10]
     DMD, DMN, NMN, trM, DrD, DrN, NrN, trMr = geo[11], geo[12], geo[13], geo[14], geo[15], geo[16], geo[17], geo[18]
-    s_p, mantissa, two = np.empty(_SAMPLES), np.empty(_SAMPLES), np.empty(_SAMPLES)
-    two_bits = two.view(np.int64)
-    val, u = np.empty((6, _SAMPLES)), np.empty((6, _SAMPLES))
-    clear2 = (clearance * z) ** 2
+    s_p, mantissa, bits = np.empty(_SAMPLES, np.float32), np.empty(_SAMPLES, np.float32), np.empty(_SAMPLES, np.int32)
+    two = bits.view(np.float32)
+    val, u = np.empty((6, _SAMPLES), np.float32), np.empty((6, _SAMPLES), np.float32)
+    clear2 = ((clearance * z) ** 2).astype(np.float32)
     k = r.shape[0]
     for lo in range(0, k, per_block):
         n_links = min(per_block, k - lo)
@@ -383,38 +390,38 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
                     DrD[j], DrN[j], NrN[j] = _moment_terms(second_moment, a, d0, d1, d2, a0, a1, a2)
                     trMr[j] = second_moment[a, 0] + second_moment[a, 1] + second_moment[a, 2]
         for p in range(6):
-            c, zp, sg, cl2 = offset[p], z[p], sigma[p], clear2[p]
+            c, zp, sg, cl2 = _F(offset[p]), _F(z[p]), _F(sigma[p]), clear2[p]
             for j in range(m):
                 h = dn[j] - c * Nn[j]
-                s_p[j] = math.sqrt(dd[j] - 2.0 * c * dN[j] + c * c + max(cl2 - h * h, 0.0))
-                mantissa[j], two[j] = _exp64_parts(sg * s_p[j])
-            for j in range(m):
-                two_bits[j] = two_bits[j] << 52
+                s_p[j] = math.sqrt(dd[j] - _TWO * c * dN[j] + c * c + max(cl2 - h * h, _ZERO))
+                x = sg * s_p[j]
+                p_x, bits[j] = _exp_parts(x)
+                mantissa[j] = p_x if x < _FAR_EXP_CUT else _ZERO
             val_p, u_p = val[p], u[p]
             if not gradients:
                 # Leaf receivers: no gradients, and no moment terms of their own.
                 for j in range(m):
-                    inv = 1.0 / s_p[j]
+                    inv = _ONE / s_p[j]
                     ss = sg * s_p[j]
                     ex = mantissa[j] * two[j] * zp
                     inv3 = inv * inv * inv
-                    f1 = -ex * (3.0 + ss * (3.0 + ss)) * inv3 * inv
-                    f2 = ex * (12.0 + ss * (12.0 + ss * (5.0 + ss))) * inv3 * inv * inv
-                    wMw = (DMD[j] - 2.0 * c * DMN[j] + c * c * NMN[j]) * (inv * inv)
-                    val_p[j] = wq[j] * (ex * (1.0 + ss) * inv3 + 0.5 * (f2 * wMw + f1 * inv * (trM[j] - wMw)))
+                    f1 = -ex * (_THREE + ss * (_THREE + ss)) * inv3 * inv
+                    f2 = ex * (_TWELVE + ss * (_TWELVE + ss * (_FIVE + ss))) * inv3 * inv * inv
+                    wMw = (DMD[j] - _TWO * c * DMN[j] + c * c * NMN[j]) * (inv * inv)
+                    val_p[j] = wq[j] * (ex * (_ONE + ss) * inv3 + _HALF * (f2 * wMw + f1 * inv * (trM[j] - wMw)))
                 continue
             for j in range(m):
-                inv = 1.0 / s_p[j]
+                inv = _ONE / s_p[j]
                 ss = sg * s_p[j]
                 ex = mantissa[j] * two[j] * zp
                 inv3 = inv * inv * inv
-                f1 = -ex * (3.0 + ss * (3.0 + ss)) * inv3 * inv
-                f2 = ex * (12.0 + ss * (12.0 + ss * (5.0 + ss))) * inv3 * inv * inv
+                f1 = -ex * (_THREE + ss * (_THREE + ss)) * inv3 * inv
+                f2 = ex * (_TWELVE + ss * (_TWELVE + ss * (_FIVE + ss))) * inv3 * inv * inv
                 inv_s2 = inv * inv
-                wMw = (DMD[j] - 2.0 * c * DMN[j] + c * c * NMN[j]) * inv_s2
-                wMr = (DrD[j] - 2.0 * c * DrN[j] + c * c * NrN[j]) * inv_s2
+                wMw = (DMD[j] - _TWO * c * DMN[j] + c * c * NMN[j]) * inv_s2
+                wMr = (DrD[j] - _TWO * c * DrN[j] + c * c * NrN[j]) * inv_s2
                 moments = f2 * (wMw + wMr) + f1 * inv * (trM[j] - wMw + trMr[j] - wMr)
-                val_p[j] = wq[j] * (ex * (1.0 + ss) * inv3 + 0.5 * moments)
+                val_p[j] = wq[j] * (ex * (_ONE + ss) * inv3 + _HALF * moments)
                 u_p[j] = wq[j] * f1 * inv
         for ch in range(3):
             sc, c1, c2 = scale[ch], offset[ch], offset[ch + 3]

@@ -78,7 +78,9 @@ def test_arrangement_matches(monkeypatch, scene):
 
 def test_far_coefficients_match(monkeypatch, scene):
     """Every far-link rule: point or 7-point emitter, with gradients or the
-    value only."""
+    value only. The kernel's arithmetic is single precision, as the store
+    the coefficients go to (measured within 2.5e-6 of the double-precision
+    numpy code, 1e-6 of each row's largest)."""
     v, f, tree, g = scene
     far, _, _, _ = lk.refine(tree, g, MARBLE, lk.Oracle.from_tolerance(0.1))
     rng = np.random.default_rng(0)
@@ -88,7 +90,7 @@ def test_far_coefficients_match(monkeypatch, scene):
         for gradients in (True, False):
             a, b = both(monkeypatch, lk.far_coefficients, tree, g, v[f], r, e, cubature, MARBLE, gradients)
             assert np.all(np.isfinite(a)) and np.abs(a).max() > 0
-            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max())
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6 * np.abs(b).max())
 
 
 def test_form_factors_match(monkeypatch):
