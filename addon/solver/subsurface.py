@@ -284,9 +284,9 @@ class SubsurfaceSolver:
         (``links.turn_gradients``). Only the stale links are re-tested
         (``_relink_stale``); when most are (a whole-mesh deformation), all
         are, without scoring them, unless the geometry is back where the
-        links were made from scratch (they are made again). Without an ``update_budget``, a link set
-        grown by more than ``_REGROWTH`` since it was made is made again from
-        scratch (which also coarsens)."""
+        links were made from scratch (they are made again). Without an
+        ``update_budget``, a link set grown by more than ``_REGROWTH`` since
+        it was made is made again from scratch (which also coarsens)."""
         if len(parts) > _MAX_PARTS:
             parts = _merge(parts)
         history = self._history
