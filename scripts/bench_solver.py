@@ -75,6 +75,8 @@ def reference(name, v, f, E, receivers, material=MARBLE):
         B = brute_force_radiosity(v, f, E, material, receivers=receivers)
         np.save(path, B)
     some = receivers[:: max(1, len(receivers) // 40)][:40]
+    # Once untimed: with the answers cached, the first call would time numba compiling its kernel.
+    brute_force_radiosity(v, f, E, material, receivers=some[:1])
     t = time.perf_counter()
     brute_force_radiosity(v, f, E, material, receivers=some)
     return B, (time.perf_counter() - t) * len(f) / len(some)

@@ -343,7 +343,8 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
     135-190 ns a link on one thread (docs/design.md, "Compiled kernels").
     The poles' arithmetic is single precision, as the coefficients' store:
     twice the lanes of double, and far links to leaf receivers 166 against
-    90 ns (within 2.5e-6 of the numpy code). Each channel's gradients come
+    90 ns on a machine 3x slower than the one of the figures above (within
+    2.5e-6 of the numpy code). Each channel's gradients come
     from three sums over its two poles, as in ``links._sampled``."""
     nq = 7 if cubature else 1
     per_block = _SAMPLES // nq
@@ -426,10 +427,21 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
         for ch in range(3):
             sc, c1, c2 = scale[ch], offset[ch], offset[ch + 3]
             v1, v2, u1, u2 = val[ch], val[ch + 3], u[ch], u[ch + 3]
-            if nq == 1 and not gradients:
+            if nq == 1:
                 row = out[0, ch]
                 for i in range(n_links):
                     row[lo + i] = sc * (v1[i] + v2[i])
+                if gradients:
+                    # One sample a link: its sums below are single terms.
+                    px, py, pz, qx, qy, qz = out[1, ch], out[2, ch], out[3, ch], out[4, ch], out[5, ch], out[6, ch]
+                    for i in range(n_links):
+                        w0, w1, w2 = u1[i] + u2[i], c1 * u1[i] + c2 * u2[i], c1 * c1 * u1[i] + c2 * c2 * u2[i]
+                        px[lo + i] = sc * (N0[i] * w1 - D0[i] * w0)
+                        py[lo + i] = sc * (N1[i] * w1 - D1[i] * w0)
+                        pz[lo + i] = sc * (N2[i] * w1 - D2[i] * w0)
+                        qx[lo + i] = sc * (N0[i] * w2 - D0[i] * w1)
+                        qy[lo + i] = sc * (N1[i] * w2 - D1[i] * w1)
+                        qz[lo + i] = sc * (N2[i] * w2 - D2[i] * w1)
                 continue
             for i in range(n_links):
                 value, U1, U2, DU0, DU1, DU2, DV0, DV1, DV2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
