@@ -155,9 +155,9 @@ _LOG2E, _LN2_HI, _LN2_LO, _EXP_MAX = _F(1.44269504088896341), _F(0.693359375), _
 _EXP_P = tuple(_F(c) for c in (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2,
                                1.6666665459e-1, 5.0000001201e-1))  # fmt: skip
 _FIVE, _TWELVE = _F(5.0), _F(12.0)
-# Far coefficients take exp(-x) as zero beyond this: their products with the
-# kernel's powers of 1/s would be subnormal in single precision (each a slow
-# microcode assist), and exp(-60) is 1e-26.
+# Far coefficients take exp(-x) as zero beyond this (exp(-60) is 1e-26):
+# ``_exp_parts`` holds at exp(-87) beyond 87, and the products of such values
+# with the kernel's powers of 1/s would be subnormal in single precision.
 _FAR_EXP_CUT = _F(60.0)
 _BLOCK = 256
 
@@ -344,8 +344,8 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
     The poles' arithmetic is single precision, as the coefficients' store:
     twice the lanes of double, and far links to leaf receivers 166 against
     90 ns on a machine 3x slower than the one of the figures above (within
-    2.5e-6 of the numpy code). Each channel's gradients come
-    from three sums over its two poles, as in ``links._sampled``."""
+    2.5e-6 of the numpy code). Each channel's gradients come from three
+    sums over its two poles, as in ``links._sampled``."""
     nq = 7 if cubature else 1
     per_block = _SAMPLES // nq
     geo = np.zeros((19, _SAMPLES), np.float32)
