@@ -467,18 +467,18 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
 
 @_jit
 def gather(recv, emit, rows, E_channels, out, starts):
-    """``evaluate.gather``: adds to ``out`` (n, c, 3) the sum over links of
+    """``evaluate.gather`` for one coefficient (leaf receivers) or seven
+    (cluster receivers): adds to ``out`` (n, c, 3) the sum over links of
     ``rows[:, :, link] * E_channels[:, emit]``; runs of one receiver (from
     ``starts``, or of length one if ``starts`` is empty) sum in registers.
 
-    With one coefficient, a pass over the run per channel; with several
-    (cluster receivers' seven), one pass over the run into c x 3 sums: runs
-    average 22 links at 32K, too short for 21 passes (half the time, the
-    same sums in the same order)."""
+    With one coefficient, a pass over the run per channel; with seven, one
+    pass over the run into 21 named sums: runs average 22 links at 32K, too
+    short for 21 passes, and sums in an array stay in memory (3.1x slower
+    on runs, 1.7x on single links; the same sums in the same order)."""
     k, c = recv.shape[0], rows.shape[0]
     g = starts.shape[0]
     runs = g if g else k
-    sums = np.zeros((c, 3))
     for run in range(runs):
         lo = starts[run] if g else run
         hi = (starts[run + 1] if run + 1 < g else k) if g else run + 1
@@ -490,17 +490,26 @@ def gather(recv, emit, rows, E_channels, out, starts):
                     acc += rows[0, ch, i] * E_channels[ch, emit[i]]
                 out[a, 0, ch] += acc
             continue
-        sums[:] = 0.0
+        s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = s30 = s31 = s32 = 0.0
+        s40 = s41 = s42 = s50 = s51 = s52 = s60 = s61 = s62 = 0.0
         for i in range(lo, hi):
             e = emit[i]
             e0, e1, e2 = E_channels[0, e], E_channels[1, e], E_channels[2, e]
-            for j in range(c):
-                sums[j, 0] += rows[j, 0, i] * e0
-                sums[j, 1] += rows[j, 1, i] * e1
-                sums[j, 2] += rows[j, 2, i] * e2
-        for j in range(c):
-            for ch in range(3):
-                out[a, j, ch] += sums[j, ch]
+            s00, s01, s02 = s00 + rows[0, 0, i] * e0, s01 + rows[0, 1, i] * e1, s02 + rows[0, 2, i] * e2
+            s10, s11, s12 = s10 + rows[1, 0, i] * e0, s11 + rows[1, 1, i] * e1, s12 + rows[1, 2, i] * e2
+            s20, s21, s22 = s20 + rows[2, 0, i] * e0, s21 + rows[2, 1, i] * e1, s22 + rows[2, 2, i] * e2
+            s30, s31, s32 = s30 + rows[3, 0, i] * e0, s31 + rows[3, 1, i] * e1, s32 + rows[3, 2, i] * e2
+            s40, s41, s42 = s40 + rows[4, 0, i] * e0, s41 + rows[4, 1, i] * e1, s42 + rows[4, 2, i] * e2
+            s50, s51, s52 = s50 + rows[5, 0, i] * e0, s51 + rows[5, 1, i] * e1, s52 + rows[5, 2, i] * e2
+            s60, s61, s62 = s60 + rows[6, 0, i] * e0, s61 + rows[6, 1, i] * e1, s62 + rows[6, 2, i] * e2
+        o = out[a]
+        o[0, 0], o[0, 1], o[0, 2] = o[0, 0] + s00, o[0, 1] + s01, o[0, 2] + s02
+        o[1, 0], o[1, 1], o[1, 2] = o[1, 0] + s10, o[1, 1] + s11, o[1, 2] + s12
+        o[2, 0], o[2, 1], o[2, 2] = o[2, 0] + s20, o[2, 1] + s21, o[2, 2] + s22
+        o[3, 0], o[3, 1], o[3, 2] = o[3, 0] + s30, o[3, 1] + s31, o[3, 2] + s32
+        o[4, 0], o[4, 1], o[4, 2] = o[4, 0] + s40, o[4, 1] + s41, o[4, 2] + s42
+        o[5, 0], o[5, 1], o[5, 2] = o[5, 0] + s50, o[5, 1] + s51, o[5, 2] + s52
+        o[6, 0], o[6, 1], o[6, 2] = o[6, 0] + s60, o[6, 1] + s61, o[6, 2] + s62
 
 
 @_jit

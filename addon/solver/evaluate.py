@@ -45,7 +45,7 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
     """
     if recv.size == 0:
         return out
-    if compiled.ENABLED:
+    if compiled.ENABLED and rows.shape[0] in (1, 7):
         if starts is None:
             # Unsorted links: each thread adds into its own copy of ``out``,
             # when there are links enough to pay for the copies (a relink's
