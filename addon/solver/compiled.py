@@ -472,10 +472,11 @@ def gather(recv, emit, rows, E_channels, out, starts):
     ``rows[:, :, link] * E_channels[:, emit]``; runs of one receiver (from
     ``starts``, or of length one if ``starts`` is empty) sum in registers.
 
-    With one coefficient, a pass over the run per channel; with seven, one
-    pass over the run into 21 named sums: runs average 22 links at 32K, too
-    short for 21 passes, and sums in an array stay in memory (3.1x slower
-    on runs, 1.7x on single links; the same sums in the same order)."""
+    One pass over the run into named sums, 3 or 21: runs average 22 links
+    at 32K, too short for a pass per sum, and sums in an array stay in
+    memory (seven coefficients: 3.1x slower on runs, 1.7x on single links;
+    one: a pass per channel 1.4x slower on runs; the same sums in the same
+    order)."""
     k, c = recv.shape[0], rows.shape[0]
     g = starts.shape[0]
     runs = g if g else k
@@ -484,11 +485,12 @@ def gather(recv, emit, rows, E_channels, out, starts):
         hi = (starts[run + 1] if run + 1 < g else k) if g else run + 1
         a = recv[lo]
         if c == 1:
-            for ch in range(3):
-                acc = 0.0
-                for i in range(lo, hi):
-                    acc += rows[0, ch, i] * E_channels[ch, emit[i]]
-                out[a, 0, ch] += acc
+            s0 = s1 = s2 = 0.0
+            for i in range(lo, hi):
+                e = emit[i]
+                s0, s1, s2 = s0 + rows[0, 0, i] * E_channels[0, e], s1 + rows[0, 1, i] * E_channels[1, e], \
+                    s2 + rows[0, 2, i] * E_channels[2, e]
+            out[a, 0, 0], out[a, 0, 1], out[a, 0, 2] = out[a, 0, 0] + s0, out[a, 0, 1] + s1, out[a, 0, 2] + s2
             continue
         s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = s30 = s31 = s32 = 0.0
         s40 = s41 = s42 = s50 = s51 = s52 = s60 = s61 = s62 = 0.0
