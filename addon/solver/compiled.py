@@ -428,20 +428,24 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
             sc, c1, c2 = scale[ch], offset[ch], offset[ch + 3]
             v1, v2, u1, u2 = val[ch], val[ch + 3], u[ch], u[ch + 3]
             if nq == 1:
+                # Single precision, as the poles: with double factors each
+                # product converts there and back (8-13% of the cluster
+                # receivers' time).
+                f, g1, g2 = _F(sc), _F(c1), _F(c2)
                 row = out[0, ch]
                 for i in range(n_links):
-                    row[lo + i] = sc * (v1[i] + v2[i])
+                    row[lo + i] = f * (v1[i] + v2[i])
                 if gradients:
                     # One sample a link: its sums below are single terms.
                     px, py, pz, qx, qy, qz = out[1, ch], out[2, ch], out[3, ch], out[4, ch], out[5, ch], out[6, ch]
                     for i in range(n_links):
-                        w0, w1, w2 = u1[i] + u2[i], c1 * u1[i] + c2 * u2[i], c1 * c1 * u1[i] + c2 * c2 * u2[i]
-                        px[lo + i] = sc * (N0[i] * w1 - D0[i] * w0)
-                        py[lo + i] = sc * (N1[i] * w1 - D1[i] * w0)
-                        pz[lo + i] = sc * (N2[i] * w1 - D2[i] * w0)
-                        qx[lo + i] = sc * (N0[i] * w2 - D0[i] * w1)
-                        qy[lo + i] = sc * (N1[i] * w2 - D1[i] * w1)
-                        qz[lo + i] = sc * (N2[i] * w2 - D2[i] * w1)
+                        t0, t1, t2 = u1[i] + u2[i], g1 * u1[i] + g2 * u2[i], g1 * g1 * u1[i] + g2 * g2 * u2[i]
+                        px[lo + i] = f * (N0[i] * t1 - D0[i] * t0)
+                        py[lo + i] = f * (N1[i] * t1 - D1[i] * t0)
+                        pz[lo + i] = f * (N2[i] * t1 - D2[i] * t0)
+                        qx[lo + i] = f * (N0[i] * t2 - D0[i] * t1)
+                        qy[lo + i] = f * (N1[i] * t2 - D1[i] * t1)
+                        qz[lo + i] = f * (N2[i] * t2 - D2[i] * t1)
                 continue
             for i in range(n_links):
                 value, U1, U2, DU0, DU1, DU2, DV0, DV1, DV2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
@@ -1806,11 +1810,12 @@ def shadow_visibility(points, normals, R, perspective, tan_half, origin, texel, 
 
 
 @_jit
-def _pair_frame(src, i, j, pick, F):
-    """Into ``F`` (3, 3), rows (a, b, a x b): a along node i's normal, b
-    from the offset to node j's centroid (``pick`` 0) or node j's normal (1)
-    less its part along a; ``src`` (7, m) node components. Returns the sine
-    between a and that vector (0 where it is not defined)."""
+def _pair_frame(src, i, j, pick):
+    """The sine between a and b's vector (0 where it is not defined) and
+    the rows (a, b, a x b) of a frame, as ten float64 scalars: a along node
+    i's normal, b from the offset to node j's centroid (``pick`` 0) or node
+    j's normal (1) less its part along a; ``src`` (7, m) node components."""
+    F = np.float64
     ax, ay, az = src[3, i], src[4, i], src[5, i]
     na = math.sqrt(ax * ax + ay * ay + az * az)
     if pick == 0:
@@ -1819,18 +1824,16 @@ def _pair_frame(src, i, j, pick, F):
         vx, vy, vz = src[3, j], src[4, j], src[5, j]
     nv = math.sqrt(vx * vx + vy * vy + vz * vz)
     if not (na > 0.0 and nv > 0.0):
-        return 0.0
+        return F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0)
     ax, ay, az = ax / na, ay / na, az / na
     t = vx * ax + vy * ay + vz * az
     bx, by, bz = vx - t * ax, vy - t * ay, vz - t * az
     nb = math.sqrt(bx * bx + by * by + bz * bz)
     if not nb > 0.0:
-        return 0.0
+        return F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0), F(0.0)
     bx, by, bz = bx / nb, by / nb, bz / nb
-    F[0, 0], F[0, 1], F[0, 2] = ax, ay, az
-    F[1, 0], F[1, 1], F[1, 2] = bx, by, bz
-    F[2, 0], F[2, 1], F[2, 2] = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-    return nb / nv
+    cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    return F(nb / nv), F(ax), F(ay), F(az), F(bx), F(by), F(bz), F(cx), F(cy), F(cz)
 
 
 # fmt: off
@@ -1839,32 +1842,35 @@ def turn_gradients(r, e, dead, moved, now, then, min_sine, coef, bad, first, las
 # fmt: on
     """``links.turn_gradients`` for cluster-receiver links [first, last):
     the position and normal gradients in ``coef`` (7, 3, k) of live links
-    with a ``moved`` end turn by the rotation from their pair frame
-    (``_pair_frame``) in ``then`` (7, n) to that in ``now`` (7, n);
+    with a ``moved`` end turn by the rotation Q = F1^T F0 from their pair
+    frame (``_pair_frame``) in ``then`` (7, n) to that in ``now`` (7, n);
     ``bad[i]`` where the frame is not defined well enough (sine below
-    ``min_sine``) to turn them."""
-    F0 = np.empty((3, 3))
-    F1 = np.empty((3, 3))
-    Q = np.empty((3, 3))
-    g = np.empty(3)
+    ``min_sine``) to turn them. Frames and rotation in scalars, not small
+    arrays (which stay in memory)."""
+    F = np.float64
     for i in range(first, last):
         bad[i] = False
         a, b = r[i], e[i]
         if dead[i] or not (moved[a] or moved[b]):
             continue
-        pick = 0 if _pair_frame(then, a, b, 0, F0) >= min_sine else 1
-        if pick == 1 and _pair_frame(then, a, b, 1, F0) < min_sine:
+        pick = 0
+        s0, a0, a1, a2, b0, b1, b2, c0, c1, c2 = _pair_frame(then, a, b, 0)
+        if not s0 >= min_sine:
+            pick = 1
+            s0, a0, a1, a2, b0, b1, b2, c0, c1, c2 = _pair_frame(then, a, b, 1)
+            if s0 < min_sine:
+                bad[i] = True
+                continue
+        s1, x0, x1, x2, y0, y1, y2, w0, w1, w2 = _pair_frame(now, a, b, pick)
+        if s1 < min_sine:
             bad[i] = True
             continue
-        if _pair_frame(now, a, b, pick, F1) < min_sine:
-            bad[i] = True
-            continue
-        for p in range(3):
-            for q in range(3):
-                Q[p, q] = F1[0, p] * F0[0, q] + F1[1, p] * F0[1, q] + F1[2, p] * F0[2, q]
+        q00, q01, q02 = x0 * a0 + y0 * b0 + w0 * c0, x0 * a1 + y0 * b1 + w0 * c1, x0 * a2 + y0 * b2 + w0 * c2
+        q10, q11, q12 = x1 * a0 + y1 * b0 + w1 * c0, x1 * a1 + y1 * b1 + w1 * c1, x1 * a2 + y1 * b2 + w1 * c2
+        q20, q21, q22 = x2 * a0 + y2 * b0 + w2 * c0, x2 * a1 + y2 * b1 + w2 * c1, x2 * a2 + y2 * b2 + w2 * c2
         for ch in range(3):
             for block in (1, 4):
-                for q in range(3):
-                    g[q] = coef[block + q, ch, i]
-                for p in range(3):
-                    coef[block + p, ch, i] = Q[p, 0] * g[0] + Q[p, 1] * g[1] + Q[p, 2] * g[2]
+                g0, g1, g2 = F(coef[block, ch, i]), F(coef[block + 1, ch, i]), F(coef[block + 2, ch, i])
+                coef[block, ch, i] = q00 * g0 + q01 * g1 + q02 * g2
+                coef[block + 1, ch, i] = q10 * g0 + q11 * g1 + q12 * g2
+                coef[block + 2, ch, i] = q20 * g0 + q21 * g1 + q22 * g2
