@@ -75,8 +75,9 @@ def reference(name, v, f, E, receivers, material=MARBLE):
         B = brute_force_radiosity(v, f, E, material, receivers=receivers)
         np.save(path, B)
     some = receivers[:: max(1, len(receivers) // 40)][:40]
-    # Once untimed: with the answers cached, the first call would time numba compiling its kernel.
-    brute_force_radiosity(v, f, E, material, receivers=some[:1])
+    # Once untimed, on the same receivers: with the answers cached, the first call would time numba
+    # compiling (one receiver was not enough after a kernel changed: woody read 488 s instead of 12).
+    brute_force_radiosity(v, f, E, material, receivers=some)
     t = time.perf_counter()
     brute_force_radiosity(v, f, E, material, receivers=some)
     return B, (time.perf_counter() - t) * len(f) / len(some)

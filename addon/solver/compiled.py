@@ -429,8 +429,8 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
             v1, v2, u1, u2 = val[ch], val[ch + 3], u[ch], u[ch + 3]
             if nq == 1:
                 # Single precision, as the poles: with double factors each
-                # product converts there and back (8-13% of the cluster
-                # receivers' time).
+                # product converts there and back (7-24% of a cluster
+                # receiver's link on one thread).
                 f, g1, g2 = _F(sc), _F(c1), _F(c2)
                 row = out[0, ch]
                 for i in range(n_links):
