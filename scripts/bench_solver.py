@@ -76,7 +76,7 @@ def reference(name, v, f, E, receivers, material=MARBLE):
         np.save(path, B)
     some = receivers[:: max(1, len(receivers) // 40)][:40]
     # Once untimed, on the same receivers: with the answers cached, the first call would time numba
-    # compiling (one receiver was not enough after a kernel changed: woody read 488 s instead of 12).
+    # compiling (one receiver was not enough after a kernel changed: woody read 488 s instead of 10-15).
     brute_force_radiosity(v, f, E, material, receivers=some)
     t = time.perf_counter()
     brute_force_radiosity(v, f, E, material, receivers=some)
