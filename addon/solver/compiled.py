@@ -1523,12 +1523,15 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
 
 
 @_jit
-def leaf_sums(tri, first, last, sums, own):
+def leaf_sums(tri, degenerate, first, last, sums, leaf):
     """Per leaf t in [first, last) of tri (L, 3, 3) (tree order), the sums
     ``sum_up`` adds over nodes, as ``sums[t]`` (16,): area a, a times the
     centroid c (3), the area vector (3), a (M / 12 + c c^T) with M the
-    corners' scatter (6: xx, yy, zz, xy, xz, yz) and c (3); and ``own[t]``,
-    the farthest corner from c."""
+    corners' scatter (6: xx, yy, zz, xy, xz, yz) and c (3); and in the
+    columns ``leaf[:, t]`` (8,) what ``node_geometry`` reads per leaf of a
+    node: c (3), the farthest corner from c, the unit normal (3), and 1 if
+    the leaf's area exceeds ``degenerate`` times that distance squared and
+    it has a normal (0 otherwise)."""
     for t in range(first, last):
         u0, u1, u2 = tri[t, 1, 0] - tri[t, 0, 0], tri[t, 1, 1] - tri[t, 0, 1], tri[t, 1, 2] - tri[t, 0, 2]
         v0, v1, v2 = tri[t, 2, 0] - tri[t, 0, 0], tri[t, 2, 1] - tri[t, 0, 1], tri[t, 2, 2] - tri[t, 0, 2]
@@ -1547,13 +1550,19 @@ def leaf_sums(tri, first, last, sums, own):
             m4 += d0 * d2
             m5 += d1 * d2
             far = max(far, d0 * d0 + d1 * d1 + d2 * d2)
-        own[t] = math.sqrt(far)
+        own = math.sqrt(far)
         row = sums[t]
         row[0], row[1], row[2], row[3] = a, a * c0, a * c1, a * c2
         row[4], row[5], row[6] = x0, x1, x2
         row[7], row[8], row[9] = a * (m0 / 12.0 + c0 * c0), a * (m1 / 12.0 + c1 * c1), a * (m2 / 12.0 + c2 * c2)
         row[10], row[11], row[12] = a * (m3 / 12.0 + c0 * c1), a * (m4 / 12.0 + c0 * c2), a * (m5 / 12.0 + c1 * c2)
         row[13], row[14], row[15] = c0, c1, c2
+        leaf[0, t], leaf[1, t], leaf[2, t], leaf[3, t] = c0, c1, c2, own
+        sized = a > degenerate * own * own and a > 0.0
+        leaf[4, t] = x0 / a if sized else 0.0
+        leaf[5, t] = x1 / a if sized else 0.0
+        leaf[6, t] = x2 / a if sized else 0.0
+        leaf[7, t] = 1.0 if sized else 0.0
 
 
 @_jit
@@ -1567,15 +1576,18 @@ def sum_up(sums, child_ptr, children, n_leaves):
 
 
 @_jit
-def node_geometry(sums, own, leaf_lo, leaf_hi, degenerate, first, last, area, centroid, normal, flatness, radius,
-                  second, spread):
+def node_geometry(sums, leaf, leaf_lo, leaf_hi, first, last, area, centroid, normal, flatness, radius, second,
+                  spread):
     """``hierarchy.node_geometry`` for nodes [first, last) from their
-    ``sums`` (``sum_up``) and the leaves' own radii ``own`` (L,): the radius
-    is the farthest leaf corner from the centroid (exact for a leaf; for a
-    cluster over its leaves: centroid distance plus own radius), and the
-    normal spread the farthest leaf normal from the node's, over leaves whose
-    area exceeds ``degenerate`` times their radius squared."""
-    L = own.shape[0]
+    ``sums`` (``sum_up``) and the leaves' columns ``leaf`` (``leaf_sums``):
+    the radius is the farthest leaf corner from the centroid (exact for a
+    leaf; for a cluster over its leaves: centroid distance plus the leaf's
+    own), and the normal spread the farthest leaf normal from the node's,
+    over the sized leaves. The loop over a cluster's leaves reads contiguous
+    columns, with no division and one square root a leaf (the spread's at
+    the end): 4x faster than reading each leaf's sums."""
+    L = leaf.shape[1]
+    lc0, lc1, lc2, own, ln0, ln1, ln2, keep = leaf[0], leaf[1], leaf[2], leaf[3], leaf[4], leaf[5], leaf[6], leaf[7]
     for n in range(first, last):
         row = sums[n]
         A = row[0]
@@ -1601,18 +1613,13 @@ def node_geometry(sums, own, leaf_lo, leaf_hi, degenerate, first, last, area, ce
             radius[n] = own[n]
             spread[n] = 0.0
         else:
-            far = turn = 0.0
+            k0, k1, k2 = normal[n, 0], normal[n, 1], normal[n, 2]
+            far = turn2 = 0.0
             for t in range(lo, hi):
-                c = sums[t]
-                far = max(far, math.sqrt((c[13] - g0) ** 2 + (c[14] - g1) ** 2 + (c[15] - g2) ** 2) + own[t])
-                length = math.sqrt(c[4] ** 2 + c[5] ** 2 + c[6] ** 2)
-                if c[0] > degenerate * own[t] * own[t] and length > 0:
-                    d0 = c[4] / length - normal[n, 0]
-                    d1 = c[5] / length - normal[n, 1]
-                    d2 = c[6] / length - normal[n, 2]
-                    turn = max(turn, math.sqrt(d0 * d0 + d1 * d1 + d2 * d2))
+                far = max(far, math.sqrt((lc0[t] - g0) ** 2 + (lc1[t] - g1) ** 2 + (lc2[t] - g2) ** 2) + own[t])
+                turn2 = max(turn2, keep[t] * ((ln0[t] - k0) ** 2 + (ln1[t] - k1) ** 2 + (ln2[t] - k2) ** 2))
             radius[n] = far
-            spread[n] = turn
+            spread[n] = math.sqrt(turn2)
 
 
 @_jit

@@ -198,7 +198,7 @@ def node_geometry(tree, triangles):
     -------
     NodeGeometry
     """
-    tri = triangles[tree.order]
+    tri = np.take(triangles, tree.order, axis=0)
     if compiled.ENABLED:
         return _compiled_geometry(tree, np.ascontiguousarray(tri, dtype=np.float64))
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -276,11 +276,11 @@ def _compiled_geometry(tree, tri):
     """``node_geometry`` by the compiled kernels: leaf sums, summed up the
     tree, then each node's geometry (nodes shared between threads)."""
     n, L = tree.n_nodes, tree.n_leaves
-    sums, own = np.empty((n, 16)), np.empty(L)
-    compiled.parallel_map(lambda lo, hi: compiled.leaf_sums(tri, lo, hi, sums, own), L)
+    sums, leaf = np.empty((n, 16)), np.empty((8, L))
+    compiled.parallel_map(lambda lo, hi: compiled.leaf_sums(tri, DEGENERATE_AREA, lo, hi, sums, leaf), L)
     compiled.sum_up(sums, tree.child_ptr, tree.children, L)
     geom = NodeGeometry(*(np.empty(shape) for shape in (n, (n, 3), (n, 3), n, n, (n, 6), n)))
     out = (geom.area, geom.centroid, geom.normal, geom.flatness, geom.radius, geom.second_moment, geom.normal_spread)
-    args = (sums, own, tree.leaf_lo, tree.leaf_hi, DEGENERATE_AREA)
+    args = (sums, leaf, tree.leaf_lo, tree.leaf_hi)
     compiled.parallel_map(lambda lo, hi: compiled.node_geometry(*args, lo, hi, *out), n, 1 << 13)
     return geom

@@ -173,7 +173,7 @@ class SubsurfaceSolver:
         if self.subdivision is not None:
             vmm = self.subdivision.vertices(vmm)
         self._leaf_vertices_mm = vmm
-        self._triangles_mm = vmm[self._leaf_faces]
+        self._triangles_mm = np.take(vmm, self._leaf_faces, axis=0)
         self.geom = node_geometry(self.tree, self._triangles_mm)
         self._corner_planes = None
         self._leaf_normal = lk._unit(self.geom.normal[: self.tree.n_leaves])
@@ -408,7 +408,7 @@ class SubsurfaceSolver:
         """The leaf triangles' corners (9, L) float32, mm, in tree order (as
         ``links.History`` keeps them), made once per geometry."""
         if self._corner_planes is None:
-            corners = self._triangles_mm[self.tree.order].reshape(-1, 9).T
+            corners = np.take(self._triangles_mm, self.tree.order, axis=0).reshape(-1, 9).T
             self._corner_planes = np.ascontiguousarray(corners, dtype=np.float32)
         return self._corner_planes
 
@@ -605,8 +605,8 @@ class SubsurfaceSolver:
         B_leaf = peak * (push_down(self.tree, self.geom, acc, self._leaf_normal) + leaf[:, 0])
         self._B_leaf = B_leaf
         if per_leaf:
-            return np.maximum(B_leaf[self._slot], 0.0)
-        B = B_leaf[self._readout]
+            return np.maximum(np.take(B_leaf, self._slot, axis=0), 0.0)
+        B = np.take(B_leaf, self._readout, axis=0)
         if self.degenerate.any():
             bad = np.flatnonzero(self.degenerate)
             B[bad] = neighbour_average(
@@ -638,7 +638,7 @@ class SubsurfaceSolver:
         if self.subdivision is None:
             return vertex_average(self.faces, len(self.vertices), B, np.where(self.degenerate, 0.0, self.area))
         # Leaves around each input vertex (kept by the interpolating scheme).
-        B_fine = self._B_leaf[self._slot]
+        B_fine = np.take(self._B_leaf, self._slot, axis=0)
         a = self.geom.area[self._slot]
         return vertex_average(self._leaf_faces, self._leaf_vertices_mm.shape[0], B_fine, a)[: len(self.vertices)]
 
