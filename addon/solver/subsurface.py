@@ -425,21 +425,33 @@ class SubsurfaceSolver:
         single = lk.oracle_geometry(self.geom, self.oracle)
         restart, switch, switch_cubature, tested = [], [], [], 0
         for p, redo in zip(parts, stale, strict=True):
-            idx = np.flatnonzero(redo[: p.bounds[4]])  # near links stay near
-            r, e = p.recv[idx], p.emit[idx]
-            tested += idx.size
+            head = redo[: p.bounds[4]]  # near links stay near
+            n_redo = int(np.count_nonzero(head))
+            tested += n_redo
+            # Most far links to re-test (a whole-mesh deformation): all of
+            # them in place, the others' answers unused, rather than
+            # gathered (two gathers took 5% of such an update).
+            dense = 2 * n_redo > head.size
+            idx = None if dense else np.flatnonzero(head)
+            r, e = (p.recv[: head.size], p.emit[: head.size]) if dense else (p.recv[idx], p.emit[idx])
             bad_e, bad_r, cubature = lk.link_badness(single, is_leaf, r, e, self.material, self.oracle)
             ok = (bad_e <= 1.0) & (bad_r <= 1.0)
-            # The cubature runs (1 and 3) of the sorted ``idx``.
-            cuts = np.searchsorted(idx, p.bounds)
-            in_cubature = np.zeros(idx.size, dtype=bool)
+            # The cubature runs (1 and 3) of the tested links.
+            cuts = p.bounds if dense else np.searchsorted(idx, p.bounds)
+            in_cubature = np.zeros(r.size, dtype=bool)
             in_cubature[cuts[1] : cuts[2]] = in_cubature[cuts[3] : cuts[4]] = True
             same = ok & (cubature == in_cubature)
-            restart.append(np.stack([r[~ok], e[~ok]], axis=1))
-            switch.append(np.stack([r[ok & ~same], e[ok & ~same]], axis=1))
-            switch_cubature.append(cubature[ok & ~same])
-            p.kill(idx[~same])
-            redo[idx[~same]] = False
+            if dense:
+                same |= ~head
+            changed = np.flatnonzero(~same)
+            fail = ~ok[changed]
+            r, e, cubature = r[changed], e[changed], cubature[changed]
+            restart.append(np.stack([r[fail], e[fail]], axis=1))
+            switch.append(np.stack([r[~fail], e[~fail]], axis=1))
+            switch_cubature.append(cubature[~fail])
+            changed = changed if dense else idx[changed]
+            p.kill(changed)
+            redo[changed] = False
         start = np.concatenate(restart)
         far, cubature, near, more = lk.refine(
             self.tree, self.geom, self.material, self.oracle, start=(start[:, 0], start[:, 1])
