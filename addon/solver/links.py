@@ -775,8 +775,12 @@ class History:
                 compiled.renumber_epochs(p.epoch, p.dead, renumber)
             else:
                 p.epoch = np.where(p.dead, 0, renumber[p.epoch]).astype(np.uint8)
-        self.data[:, : keep.size] = self.data[:, keep]
-        self.corners[:, : keep.size] = self.corners[:, keep]
+        # Rows move down in place, only those after the first dropped one
+        # (copying every kept row through a temporary took 2-4% of a pose).
+        for to, row in enumerate(keep):
+            if to != row:
+                self.data[:, to] = self.data[:, row]
+                self.corners[:, to] = self.corners[:, row]
         self.rows = keep.size
 
     def motion(self, geom, material):
