@@ -69,7 +69,7 @@ class Material:
     so a solver can tell a material change from a repeated assignment.
     """
 
-    __slots__ = ("eta", "sigma_a", "sigma_s_prime")
+    __slots__ = ("_derived", "eta", "sigma_a", "sigma_s_prime")
 
     def __init__(self, sigma_s_prime, sigma_a, eta=PRESET_ETA):
         sigma_s_prime = _coefficients("sigma_s_prime", sigma_s_prime)
@@ -88,6 +88,7 @@ class Material:
         object.__setattr__(self, "sigma_s_prime", sigma_s_prime)
         object.__setattr__(self, "sigma_a", sigma_a)
         object.__setattr__(self, "eta", eta)
+        object.__setattr__(self, "_derived", _derived(sigma_s_prime, sigma_a, eta))
 
     def __setattr__(self, name, value):
         raise AttributeError("Material is immutable; make a new one")
@@ -113,45 +114,48 @@ class Material:
     def __repr__(self):
         return f"Material(sigma_s_prime={self.sigma_s_prime.tolist()}, sigma_a={self.sigma_a.tolist()}, eta={self.eta})"
 
+    # The derived quantities are computed once (``_derived``): a solve reads
+    # them thousands of times (4,800 on the fly at 32K).
+
     @property
     def sigma_t_prime(self):
         """(3,) reduced extinction ``sigma_a + sigma_s_prime``, 1/mm."""
-        return self.sigma_a + self.sigma_s_prime
+        return self._derived["sigma_t_prime"]
 
     @property
     def alpha_prime(self):
         """(3,) reduced albedo ``sigma_s_prime / sigma_t_prime``."""
-        return self.sigma_s_prime / self.sigma_t_prime
+        return self._derived["alpha_prime"]
 
     @property
     def sigma_tr(self):
         """(3,) effective transport coefficient ``sqrt(3 sigma_a sigma_t_prime)``, 1/mm."""
-        return np.sqrt(3.0 * self.sigma_a * self.sigma_t_prime)
+        return self._derived["sigma_tr"]
 
     @property
     def D(self):
         """(3,) diffusion constant ``1 / (3 sigma_t_prime)``, mm."""
-        return 1.0 / (3.0 * self.sigma_t_prime)
+        return self._derived["D"]
 
     @property
     def F_dr(self):
         """Diffuse Fresnel reflectance of the boundary (Egan and Hilgeman fit)."""
-        return float(F_dr(self.eta))
+        return self._derived["F_dr"]
 
     @property
     def A(self):
         """Internal reflection parameter ``(1 + F_dr) / (1 - F_dr)``."""
-        return (1.0 + self.F_dr) / (1.0 - self.F_dr)
+        return self._derived["A"]
 
     @property
     def z_r(self):
         """(3,) depth of the real source below the surface, ``1 / sigma_t_prime``, mm."""
-        return 1.0 / self.sigma_t_prime
+        return self._derived["z_r"]
 
     @property
     def z_v(self):
         """(3,) height of the virtual source above the surface, ``z_r + 4 A D``, mm."""
-        return self.z_r + 4.0 * self.A * self.D
+        return self._derived["z_v"]
 
     @property
     def total_diffuse_reflectance(self):
@@ -159,3 +163,27 @@ class Material:
         over the plane, ``alpha'/2 (exp(-sigma_tr z_r) + exp(-sigma_tr z_v))``
         (Jensen et al. 2001, equation 10; method notes section 2)."""
         return 0.5 * self.alpha_prime * (np.exp(-self.sigma_tr * self.z_r) + np.exp(-self.sigma_tr * self.z_v))
+
+
+def _derived(sigma_s_prime, sigma_a, eta):
+    """The dipole quantities of ``Material`` (read-only arrays), from its
+    coefficients."""
+    sigma_t_prime = sigma_a + sigma_s_prime
+    F = float(F_dr(eta))
+    A = (1.0 + F) / (1.0 - F)
+    D = 1.0 / (3.0 * sigma_t_prime)
+    z_r = 1.0 / sigma_t_prime
+    out = dict(
+        sigma_t_prime=sigma_t_prime,
+        alpha_prime=sigma_s_prime / sigma_t_prime,
+        sigma_tr=np.sqrt(3.0 * sigma_a * sigma_t_prime),
+        D=D,
+        F_dr=F,
+        A=A,
+        z_r=z_r,
+        z_v=z_r + 4.0 * A * D,
+    )
+    for value in out.values():
+        if isinstance(value, np.ndarray):
+            value.setflags(write=False)
+    return out

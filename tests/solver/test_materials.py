@@ -98,3 +98,8 @@ def test_materials_are_immutable_values():
         a.eta = 1.5
     with pytest.raises(ValueError):
         a.sigma_a[0] = 1.0
+    # Derived quantities are computed once and cannot be changed through
+    # what a property returns either.
+    with pytest.raises(ValueError):
+        a.z_v[0] = 1.0
+    assert a.sigma_tr is a.sigma_tr
