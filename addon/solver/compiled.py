@@ -1585,7 +1585,8 @@ def node_geometry(sums, leaf, leaf_lo, leaf_hi, first, last, area, centroid, nor
     own), and the normal spread the farthest leaf normal from the node's,
     over the sized leaves. The loop over a cluster's leaves reads contiguous
     columns, with no division and one square root a leaf (the spread's at
-    the end): 4x faster than reading each leaf's sums."""
+    the end): the kernel took 8.7 against 14.5 ms on one thread at 32K
+    when it read each leaf's sums."""
     L = leaf.shape[1]
     lc0, lc1, lc2, own, ln0, ln1, ln2, keep = leaf[0], leaf[1], leaf[2], leaf[3], leaf[4], leaf[5], leaf[6], leaf[7]
     for n in range(first, last):

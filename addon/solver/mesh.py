@@ -78,7 +78,7 @@ def face_geometry(vertices, faces):
 def vertex_average(faces, n_vertices, values, weights):
     """Weighted average of per-face ``values`` (F, k) at each vertex (V, k);
     vertices in no weighted face get zero. Sums by ``bincount`` over the
-    faces' corners (``np.add.at`` took 23 ms for 32K faces, this 2 ms)."""
+    faces' corners (``np.add.at`` took 23 ms for 32K faces, this 4-5.5 ms)."""
     corner = faces.ravel()
     w = np.repeat(np.asarray(weights, np.float64), 3)
     wsum = np.bincount(corner, weights=w, minlength=n_vertices)
