@@ -1,10 +1,11 @@
 """Compiled per-link kernels (numba), used in place of the numpy code when
 numba can be imported: the oracle's test and the refinement rounds, far and
 near coefficients, the gather, the push-down, node geometry, and for the
-incremental mode the staleness, the turn of kept gradients, the history's
-bookkeeping, the merge of link parts and the budget's priority; and the
-lights' face frames, point and spot lights and shadow maps (projection,
-rasterizer and lookups). One link (or node, or face) at a time in a loop.
+incremental mode the staleness, the rigid bodies, the turn of kept
+gradients, the history's bookkeeping, the merge of link parts and the
+budget's priority; and the lights' face frames, point and spot lights and
+shadow maps (projection, rasterizer and lookups). One link (or node, or
+face) at a time in a loop.
 
 Each kernel computes what its numpy counterpart computes, named in its
 docstring; the numpy code stays the reference and the fallback (a Blender
@@ -1385,10 +1386,20 @@ def motion(now, then, rows, z_v, out):
 
 @_jit
 def epoch_count(epoch, dead, count):
-    """``links.History.compact``: add the live links of each epoch to ``count``."""
-    for i in range(epoch.shape[0]):
-        if not dead[i]:
-            count[epoch[i]] += 1
+    """``links.History.uses``: add the live links of each epoch to ``count``
+    (256,). Four histograms in turn: most links share an epoch, and one
+    histogram waited for its own last increment (15 against 9-11 ms on 5.5M
+    links)."""
+    local = np.zeros((4, 256), dtype=np.int64)
+    k = epoch.shape[0] // 4 * 4
+    for i in range(0, k, 4):
+        for j in range(4):
+            local[j, epoch[i + j]] += np.int64(not dead[i + j])
+    for i in range(k, epoch.shape[0]):
+        local[0, epoch[i]] += np.int64(not dead[i])
+    for j in range(4):
+        for h in range(256):
+            count[h] += local[j, h]
 
 
 @_jit
@@ -1463,6 +1474,17 @@ def _shape_change(corners, at_now, hist, at_then, now, a, then, ta):
 
 
 @_jit
+def _rigid_bound(delta, nu, d, radius_r, radius_e, z_r, z_v, sigma, near):
+    """``rigid.rigid_bound`` for one link."""
+    scale = max(d, radius_r + radius_e + z_r)
+    w = 2.0 * delta * (1.0 + nu)
+    m = 4.0 * delta + z_v * (2.0 * (nu * (d + 2.0 * delta) + w) / scale + 2.0 * nu + nu * nu)
+    if near:
+        m += max(2.0 * delta, nu * (d + radius_e + 3.0 * delta) + w)
+    return (3.0 / scale + sigma) * m
+
+
+@_jit
 def _rigid(x0, x1, x2, m0, m1, m2, y0, y1, y2, n0, n1, n2):
     """What a rigid motion of two nodes keeps, in double precision: their
     distance, each normal against their offset and the normals against each
@@ -1480,7 +1502,7 @@ def _rigid(x0, x1, x2, m0, m1, m2, y0, y1, y2, n0, n1, n2):
 # fmt: off
 @_jit
 def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, near_from, now, then, corners,
-              hist_corners, z_r, z_v, sigma, limit, out):
+              hist_corners, body, slack, z_r, z_v, sigma, limit, out):
 # fmt: on
     """``links.link_staleness``: ``links.staleness`` of each link, and for
     links that it finds stale, ``links.relative_staleness`` instead (near
@@ -1489,7 +1511,10 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
     (n,): each node's largest motion over the history's rows times the
     kernel's largest log-derivative; ``now`` (7, n), ``then`` (7, rows n):
     node components (``links.components``); ``corners`` (9, L),
-    ``hist_corners`` (9, rows L): leaf triangles."""
+    ``hist_corners`` (9, rows L): leaf triangles; ``body`` (rows n) each
+    node's rigid body since each row, ``slack`` (G, 2) theirs
+    (``rigid.bodies``; both empty: none), whose bound (``rigid.rigid_bound``)
+    stands in for the relative test where it is small enough."""
     n, L = radius.shape[0], corners.shape[1]
     for i in range(r.shape[0]):
         a, b = r[i], e[i]
@@ -1498,12 +1523,19 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
             row = np.int64(epoch[i])
             m = motion[row, a] + motion[row, b]
             score = (3.0 / (radius[a] + radius[b] + z_r) + sigma) * m
+            if score <= limit:
+                out[i] = score
+                continue
+            d = math.sqrt((centroid[a, 0] - centroid[b, 0]) ** 2 + (centroid[a, 1] - centroid[b, 1]) ** 2
+                          + (centroid[a, 2] - centroid[b, 2]) ** 2)
+            score = (3.0 / max(d, radius[a] + radius[b] + z_r) + sigma) * m
+            at = position[i] if position.shape[0] else first + i
+            if score > limit and body.shape[0]:
+                g = body[row * n + a]
+                if g >= 0 and g == body[row * n + b]:
+                    score = _rigid_bound(slack[g, 0], slack[g, 1], d, radius[a], radius[b], z_r, z_v, sigma,
+                                         at >= near_from)
             if score > limit:
-                d = math.sqrt((centroid[a, 0] - centroid[b, 0]) ** 2 + (centroid[a, 1] - centroid[b, 1]) ** 2
-                              + (centroid[a, 2] - centroid[b, 2]) ** 2)
-                score = (3.0 / max(d, radius[a] + radius[b] + z_r) + sigma) * m
-            if score > limit:
-                at = position[i] if position.shape[0] else first + i
                 ta, tb = row * n + a, row * n + b
                 dist1, pa1, pb1, nn1 = _rigid(now[0, a], now[1, a], now[2, a], now[3, a], now[4, a], now[5, a],
                                               now[0, b], now[1, b], now[2, b], now[3, b], now[4, b], now[5, b])
@@ -1846,39 +1878,244 @@ def _pair_frame(src, i, j, pick):
 
 # fmt: off
 @_jit
-def turn_gradients(r, e, dead, moved, now, then, min_sine, coef, bad, first, last):
+def turn_gradients(r, e, dead, moved, now, then, min_sine, body, rotation, coef, bad, first, last):
 # fmt: on
     """``links.turn_gradients`` for cluster-receiver links [first, last):
     the position and normal gradients in ``coef`` (7, 3, k) of live links
     with a ``moved`` end turn by the rotation Q = F1^T F0 from their pair
-    frame (``_pair_frame``) in ``then`` (7, n) to that in ``now`` (7, n);
-    ``bad[i]`` where the frame is not defined well enough (sine below
-    ``min_sine``) to turn them. Frames and rotation in scalars, not small
-    arrays (which stay in memory)."""
+    frame (``_pair_frame``) in ``then`` (7, n) to that in ``now`` (7, n),
+    or, for links within one rigid body of ``body`` (n,) (empty: none), by
+    the body's ``rotation`` (G, 3, 3); ``bad[i]`` where the frame is not
+    defined well enough (sine below ``min_sine``) to turn them. Frames and
+    rotation in scalars, not small arrays (which stay in memory)."""
     F = np.float64
     for i in range(first, last):
         bad[i] = False
         a, b = r[i], e[i]
         if dead[i] or not (moved[a] or moved[b]):
             continue
-        pick = 0
-        s0, a0, a1, a2, b0, b1, b2, c0, c1, c2 = _pair_frame(then, a, b, 0)
-        if not s0 >= min_sine:
-            pick = 1
-            s0, a0, a1, a2, b0, b1, b2, c0, c1, c2 = _pair_frame(then, a, b, 1)
-            if s0 < min_sine:
+        g = body[a] if body.shape[0] else -1
+        if g >= 0 and g == body[b]:
+            q00, q01, q02 = rotation[g, 0, 0], rotation[g, 0, 1], rotation[g, 0, 2]
+            q10, q11, q12 = rotation[g, 1, 0], rotation[g, 1, 1], rotation[g, 1, 2]
+            q20, q21, q22 = rotation[g, 2, 0], rotation[g, 2, 1], rotation[g, 2, 2]
+        else:
+            pick = 0
+            s0, a0, a1, a2, b0, b1, b2, c0, c1, c2 = _pair_frame(then, a, b, 0)
+            if not s0 >= min_sine:
+                pick = 1
+                s0, a0, a1, a2, b0, b1, b2, c0, c1, c2 = _pair_frame(then, a, b, 1)
+                if s0 < min_sine:
+                    bad[i] = True
+                    continue
+            s1, x0, x1, x2, y0, y1, y2, w0, w1, w2 = _pair_frame(now, a, b, pick)
+            if s1 < min_sine:
                 bad[i] = True
                 continue
-        s1, x0, x1, x2, y0, y1, y2, w0, w1, w2 = _pair_frame(now, a, b, pick)
-        if s1 < min_sine:
-            bad[i] = True
-            continue
-        q00, q01, q02 = x0 * a0 + y0 * b0 + w0 * c0, x0 * a1 + y0 * b1 + w0 * c1, x0 * a2 + y0 * b2 + w0 * c2
-        q10, q11, q12 = x1 * a0 + y1 * b0 + w1 * c0, x1 * a1 + y1 * b1 + w1 * c1, x1 * a2 + y1 * b2 + w1 * c2
-        q20, q21, q22 = x2 * a0 + y2 * b0 + w2 * c0, x2 * a1 + y2 * b1 + w2 * c1, x2 * a2 + y2 * b2 + w2 * c2
+            q00, q01, q02 = x0 * a0 + y0 * b0 + w0 * c0, x0 * a1 + y0 * b1 + w0 * c1, x0 * a2 + y0 * b2 + w0 * c2
+            q10, q11, q12 = x1 * a0 + y1 * b0 + w1 * c0, x1 * a1 + y1 * b1 + w1 * c1, x1 * a2 + y1 * b2 + w1 * c2
+            q20, q21, q22 = x2 * a0 + y2 * b0 + w2 * c0, x2 * a1 + y2 * b1 + w2 * c1, x2 * a2 + y2 * b2 + w2 * c2
         for ch in range(3):
             for block in (1, 4):
                 g0, g1, g2 = F(coef[block, ch, i]), F(coef[block + 1, ch, i]), F(coef[block + 2, ch, i])
                 coef[block, ch, i] = q00 * g0 + q01 * g1 + q02 * g2
                 coef[block + 1, ch, i] = q10 * g0 + q11 * g1 + q12 * g2
                 coef[block + 2, ch, i] = q20 * g0 + q21 * g1 + q22 * g2
+
+
+@_jit
+def _largest_eigenvector(A, V):
+    """Unit eigenvector (4,) of the largest eigenvalue of the symmetric
+    ``A`` (4, 4), by cyclic Jacobi rotations (``A`` and the work array ``V``
+    (4, 4) overwritten)."""
+    for i in range(4):
+        for j in range(4):
+            V[i, j] = 1.0 if i == j else 0.0
+    for _ in range(50):
+        off, diag = 0.0, 0.0
+        for i in range(4):
+            diag += A[i, i] * A[i, i]
+            for j in range(i + 1, 4):
+                off += A[i, j] * A[i, j]
+        if off <= 1e-24 * diag:
+            break
+        for p in range(3):
+            for q in range(p + 1, 4):
+                if A[p, q] == 0.0:
+                    continue
+                theta = (A[q, q] - A[p, p]) / (2.0 * A[p, q])
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(4):
+                    akp, akq = A[k, p], A[k, q]
+                    A[k, p], A[k, q] = c * akp - s * akq, s * akp + c * akq
+                for k in range(4):
+                    apk, aqk = A[p, k], A[q, k]
+                    A[p, k], A[q, k] = c * apk - s * aqk, s * apk + c * aqk
+                for k in range(4):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p], V[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+    best = 0
+    for i in range(1, 4):
+        if A[i, i] > A[best, best]:
+            best = i
+    return V[0, best], V[1, best], V[2, best], V[3, best]
+
+
+@_jit
+def _rigid_fit(S, lo, hi, A, V, R, t):
+    """Best rigid fit q = R p + t (into ``R`` (3, 3), ``t`` (3,)) of leaves
+    [lo, hi)'s corners, from prefix sums ``S`` (L + 1, 15) of their sums of
+    p, of q and of p q^T, by Horn's quaternion method (``A``, ``V`` (4, 4)
+    work)."""
+    k = 3.0 * (hi - lo)
+    pm0, pm1, pm2 = (S[hi, 0] - S[lo, 0]) / k, (S[hi, 1] - S[lo, 1]) / k, (S[hi, 2] - S[lo, 2]) / k
+    qm0, qm1, qm2 = (S[hi, 3] - S[lo, 3]) / k, (S[hi, 4] - S[lo, 4]) / k, (S[hi, 5] - S[lo, 5]) / k
+    pm, qm = (pm0, pm1, pm2), (qm0, qm1, qm2)
+    M = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = S[hi, 6 + 3 * i + j] - S[lo, 6 + 3 * i + j] - k * pm[i] * qm[j]
+    xx, xy, xz, yx, yy, yz, zx, zy, zz = M[0, 0], M[0, 1], M[0, 2], M[1, 0], M[1, 1], M[1, 2], M[2, 0], M[2, 1], \
+        M[2, 2]
+    A[0, 0], A[0, 1], A[0, 2], A[0, 3] = xx + yy + zz, yz - zy, zx - xz, xy - yx
+    A[1, 1], A[1, 2], A[1, 3] = xx - yy - zz, xy + yx, zx + xz
+    A[2, 2], A[2, 3] = -xx + yy - zz, yz + zy
+    A[3, 3] = -xx - yy + zz
+    for i in range(4):
+        for j in range(i):
+            A[i, j] = A[j, i]
+    w, x, y, z = _largest_eigenvector(A, V)
+    R[0, 0], R[0, 1], R[0, 2] = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
+    R[1, 0], R[1, 1], R[1, 2] = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
+    R[2, 0], R[2, 1], R[2, 2] = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+    for i in range(3):
+        t[i] = qm[i] - R[i, 0] * pm0 - R[i, 1] * pm1 - R[i, 2] * pm2
+
+
+@_jit
+def _stray(R, t, P, Q, origin, leaf):
+    """Largest distance of a leaf's corners now (``Q[:, leaf]``) from the
+    image under q = R p + t of where they were (``P[:, leaf]``), both (9, L)
+    taken about ``origin`` (3,)."""
+    worst = 0.0
+    for c in range(3):
+        p0, p1, p2 = P[3 * c, leaf] - origin[0], P[3 * c + 1, leaf] - origin[1], P[3 * c + 2, leaf] - origin[2]
+        dd = 0.0
+        for i in range(3):
+            dd += (R[i, 0] * p0 + R[i, 1] * p1 + R[i, 2] * p2 + t[i] - (Q[3 * c + i, leaf] - origin[i])) ** 2
+        worst = max(worst, math.sqrt(dd))
+    return worst
+
+
+# fmt: off
+@_jit
+def rigid_bodies(P, Q, then, now, leaf_lo, leaf_hi, child_ptr, children, root, min_leaves, delta, turn, label,
+                 slack, fit_R):
+# fmt: on
+    """``rigid.bodies`` into ``label`` (n,) (filled with -1), ``slack``
+    (n, 2) (zeros) and ``fit_R`` (n, 3, 3), returning the number of bodies:
+    ``P``, ``Q`` (9, L) corners then and now, ``then``, ``now`` (7, n) node
+    components."""
+    L, n = P.shape[1], label.shape[0]
+    origin = np.zeros(3)
+    for j in range(9):
+        for l in range(L):
+            origin[j % 3] += P[j, l]
+    for i in range(3):
+        origin[i] /= 3.0 * L
+    # Prefix sums over the leaves of their corners' p, q and p q^T, and of
+    # the leaves that moved at all.
+    S = np.empty((L + 1, 15))
+    S[0] = 0.0
+    moved = np.zeros(L + 1, dtype=np.int64)
+    extent2 = 0.0
+    o0, o1, o2 = origin[0], origin[1], origin[2]
+    for l in range(L):
+        change = 0
+        for j in range(9):
+            if P[j, l] != Q[j, l]:
+                change = 1
+        moved[l + 1] = moved[l] + change
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = s9 = s10 = s11 = s12 = s13 = s14 = 0.0
+        for c in range(3):
+            p0, p1, p2 = P[3 * c, l] - o0, P[3 * c + 1, l] - o1, P[3 * c + 2, l] - o2
+            q0, q1, q2 = Q[3 * c, l] - o0, Q[3 * c + 1, l] - o1, Q[3 * c + 2, l] - o2
+            s0, s1, s2, s3, s4, s5 = s0 + p0, s1 + p1, s2 + p2, s3 + q0, s4 + q1, s5 + q2
+            s6, s7, s8 = s6 + p0 * q0, s7 + p0 * q1, s8 + p0 * q2
+            s9, s10, s11 = s9 + p1 * q0, s10 + p1 * q1, s11 + p1 * q2
+            s12, s13, s14 = s12 + p2 * q0, s13 + p2 * q1, s14 + p2 * q2
+            extent2 = max(extent2, p0 * p0 + p1 * p1 + p2 * p2)
+        S[l + 1, 0], S[l + 1, 1], S[l + 1, 2] = S[l, 0] + s0, S[l, 1] + s1, S[l, 2] + s2
+        S[l + 1, 3], S[l + 1, 4], S[l + 1, 5] = S[l, 3] + s3, S[l, 4] + s4, S[l, 5] + s5
+        S[l + 1, 6], S[l + 1, 7], S[l + 1, 8] = S[l, 6] + s6, S[l, 7] + s7, S[l, 8] + s8
+        S[l + 1, 9], S[l + 1, 10], S[l + 1, 11] = S[l, 9] + s9, S[l, 10] + s10, S[l, 11] + s11
+        S[l + 1, 12], S[l + 1, 13], S[l + 1, 14] = S[l, 12] + s12, S[l, 13] + s13, S[l, 14] + s14
+    extent = math.sqrt(extent2)
+    A, V = np.empty((4, 4)), np.empty((4, 4))
+    fit_t = np.empty((n, 3))
+    count = 0
+    # Top-down, breadth first (as the numpy code's levels), so that bodies
+    # and their first roots come in the same order.
+    queue, stack = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    queue[0] = root
+    head, tail = 0, 1
+    while head < tail:
+        node = queue[head]
+        head += 1
+        lo, hi = leaf_lo[node], leaf_hi[node]
+        if hi - lo < min_leaves or moved[hi] == moved[lo]:
+            continue
+        R, t = fit_R[count], fit_t[count]
+        _rigid_fit(S, lo, hi, A, V, R, t)
+        worst = 0.0
+        for l in range(lo, hi):
+            worst = max(worst, _stray(R, t, P, Q, origin, l))
+            if worst > delta:
+                break
+        if worst > delta:
+            for j in range(child_ptr[node], child_ptr[node + 1]):
+                queue[tail] = children[j]
+                tail += 1
+            continue
+        # A root: of the first body whose fit agrees, or of a new one.
+        body = count
+        for b in range(count):
+            dR, dt = 0.0, 0.0
+            for i in range(3):
+                dt += (t[i] - fit_t[b, i]) ** 2
+                for j in range(3):
+                    dR += (R[i, j] - fit_R[b, i, j]) ** 2
+            if math.sqrt(dR) * extent + math.sqrt(dt) <= delta:
+                body = b
+                break
+        if body == count:
+            count += 1
+        # Its subtree's nodes, and their slack against the body's fit.
+        R, t = fit_R[body], fit_t[body]
+        stack[0] = node
+        top = 1
+        while top > 0:
+            top -= 1
+            m = stack[top]
+            for j in range(child_ptr[m], child_ptr[m + 1]):
+                stack[top] = children[j]
+                top += 1
+            off = abs(np.float64(now[6, m]) - np.float64(then[6, m]))
+            dc, dn = 0.0, 0.0
+            for i in range(3):
+                x0, x1, x2 = then[0, m] - origin[0], then[1, m] - origin[1], then[2, m] - origin[2]
+                dc += (now[i, m] - origin[i] - R[i, 0] * x0 - R[i, 1] * x1 - R[i, 2] * x2 - t[i]) ** 2
+                dn += (now[3 + i, m] - R[i, 0] * then[3, m] - R[i, 1] * then[4, m] - R[i, 2] * then[5, m]) ** 2
+            off = max(off, math.sqrt(dc))
+            if m < L:
+                off = max(off, _stray(R, t, P, Q, origin, m))
+            dn = math.sqrt(dn)
+            if off <= delta and dn <= turn:
+                label[m] = body
+                slack[body, 0] = max(slack[body, 0], off)
+                slack[body, 1] = max(slack[body, 1], dn)
+    return count

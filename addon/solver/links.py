@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import compiled
+from . import compiled, rigid
 from .cubature import TRIANGLE_BARY, TRIANGLE_W
 from .dipole import POLE_CLEARANCE, pole_offsets, pole_term
 from .form_factor import compiled_form_factor, form_factor, form_factor_point
@@ -729,6 +729,7 @@ class History:
         self.data = np.empty((7, capacity, geom.centroid.shape[0]), dtype=np.float32)
         self.corners = np.empty((9, capacity, corners.shape[1]), dtype=np.float32)
         self.rows = 0
+        self.live = None  # live links per row at the last compaction
         self.push(geom, corners)
 
     @property
@@ -752,18 +753,25 @@ class History:
         count = np.concatenate([[0], np.cumsum(moved)])
         return count[tree.leaf_hi] == count[tree.leaf_lo]
 
-    def compact(self, parts):
-        """Drop the rows no live link of ``parts`` uses, renumbering epochs;
-        the newest (the geometry now, which a solve with deferred links
-        goes on from) stays."""
+    def uses(self, parts):
+        """Live links (rows,) of ``parts`` whose coefficients come from each
+        row (as ``live`` keeps them from the last ``compact``)."""
         count = np.zeros(256, dtype=np.int64)
         for p in parts:
             if compiled.ENABLED:
                 compiled.epoch_count(p.epoch, p.dead, count)
             else:
                 count += np.bincount(p.epoch[~p.dead], minlength=256)
-        used = count[: self.rows] > 0
+        return count[: self.rows]
+
+    def compact(self, parts):
+        """Drop the rows no live link of ``parts`` uses, renumbering epochs;
+        the newest (the geometry now, which a solve with deferred links
+        goes on from) stays."""
+        count = self.uses(parts)
+        used = count > 0
         used[-1] = True
+        self.live = count[used]
         if used.all():
             return
         keep = np.flatnonzero(used)
@@ -782,6 +790,31 @@ class History:
                 self.data[:, to] = self.data[:, row]
                 self.corners[:, to] = self.corners[:, row]
         self.rows = keep.size
+
+    def bodies(self, tree, geom, corners, rows, delta, turn):
+        """The rigid bodies (``rigid.bodies``) of the motion since each of
+        ``rows`` (list of int; the others get none) to ``geom`` and
+        ``corners`` (9, L) now: each node's body since each row (rows n,)
+        int32, numbered across rows (-1: none), their slack (G, 2) and their
+        rotations (G, 3, 3)."""
+        n = geom.radius.shape[0]
+        body = np.full((self.rows, n), -1, dtype=np.int32)
+        now = components(geom, np.float32)
+        found = [None] * len(rows)
+
+        def part(lo, hi):
+            for i in range(lo, hi):
+                then_corners, then = self.corners[:, rows[i]], self.data[:, rows[i]]
+                found[i] = rigid.bodies(tree, then_corners, corners, then, now, delta, turn)
+
+        compiled.parallel_map(part, len(rows), 1)
+        slack, rotation, count = [np.zeros((0, 2))], [np.zeros((0, 3, 3))], 0
+        for h, (label, s, R) in zip(rows, found, strict=True):
+            body[h] = np.where(label >= 0, label + count, -1)
+            slack.append(s)
+            rotation.append(R)
+            count += s.shape[0]
+        return body.ravel(), np.concatenate(slack), np.concatenate(rotation)
 
     def motion(self, geom, material):
         """How far each node has moved since each row (rows, n), mm: centroid
@@ -811,14 +844,17 @@ def motion_reach(motion, material):
     return (3.0 / float(material.z_r.min()) + float(material.sigma_tr.max())) * motion.max(axis=0)
 
 
-def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position, bounds, material, limit):
+def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position, bounds, material, limit, bodies=None):
     """Staleness (k,) of links (r, e, epoch (k,) each) of a ``Links`` with
     run ``bounds``, at ``position`` (k,) in it (None: all of it, in order):
     from each end's motion (``staleness``; ``reach``: ``motion_reach``), and for links that this finds
-    stale, from the ends' motion relative to each other
-    (``relative_staleness``; cluster receivers' gradients then follow the
+    stale, from the ends' motion relative to each other: for links within
+    one rigid body of ``bodies`` (``History.bodies``), the body's bound
+    (``rigid.rigid_bound``) if it is within ``limit``, else
+    ``relative_staleness`` (cluster receivers' gradients then follow the
     pair's turn, ``turn_gradients``). ``corners`` (9, L) float32: the leaf
     triangles now (a row of ``History.corners``)."""
+    body, slack = (np.zeros(0, np.int32), np.zeros((0, 2))) if bodies is None else bodies[:2]
     if compiled.ENABLED:
         z_r, z_v, sigma = float(material.z_r.min()), float(material.z_v.max()), float(material.sigma_tr.max())
         now = components(geom, np.float32)
@@ -830,7 +866,7 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
             compiled.staleness(
                 reach, motion, geom.radius, geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
                 given[lo:hi] if given.size else given, lo, int(bounds[4]), now, then, corners,
-                hist_corners, z_r, z_v, sigma, float(limit), score[lo:hi],
+                hist_corners, body, slack, z_r, z_v, sigma, float(limit), score[lo:hi],
             )  # fmt: skip
 
         compiled.parallel_map(part, r.shape[0], 1 << 18)
@@ -838,6 +874,20 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
     score = staleness(geom, motion, reach, r, e, epoch, material, limit)
     k = np.flatnonzero(score > limit)
     at = k if position is None else position[k]
+    if k.size and body.size:
+        n = geom.radius.shape[0]
+        row = epoch[k].astype(np.int64) * n
+        g = body[row + r[k]]
+        one = np.flatnonzero((g >= 0) & (g == body[row + e[k]]))
+        ri, ei = r[k[one]], e[k[one]]
+        d = np.sqrt(((np.take(geom.centroid, ri, axis=0) - np.take(geom.centroid, ei, axis=0)) ** 2).sum(axis=1))
+        args = (slack[g[one]], d, geom.radius[ri], geom.radius[ei], material, at[one] >= bounds[4])
+        bound = rigid.rigid_bound(*args)
+        decided = bound <= limit
+        score[k[one[decided]]] = bound[decided]
+        rest = np.ones(k.size, dtype=bool)
+        rest[one[decided]] = False
+        k, at = k[rest], at[rest]
     if k.size:
         args = (corners, history, r[k], e[k], epoch[k], material, at >= bounds[4])
         score[k] = relative_staleness(geom, *args)
@@ -911,7 +961,7 @@ def relative_staleness(geom, corners, history, r, e, epoch, material, near):
 MIN_FRAME_SINE = 0.1
 
 
-def turn_gradients(links, now, then, moved):
+def turn_gradients(links, now, then, moved, body=None, rotation=None):
     """Turn the position and normal gradients of ``links``' cluster-receiver
     links (runs 0 and 1) that have an end ``moved`` (n,) bool, in place, by
     the rotation that takes each link's pair frame in ``then`` to its pair
@@ -923,7 +973,9 @@ def turn_gradients(links, now, then, moved):
     turns their frames, the gradients and the receiver's children alike, so
     the push-down gives what recomputed coefficients would; links whose
     ends moved relative to each other are recomputed anyway
-    (``relative_staleness``).
+    (``relative_staleness``). Links within one rigid body of ``body`` (n,)
+    int32 (``History.bodies``, since ``then``; None: none) turn by the
+    body's ``rotation`` (G, 3, 3) instead, what their frames would give.
 
     Returns (kc,) bool: the links whose frame is too ill-defined to turn
     them (``MIN_FRAME_SINE``); they are to be recomputed.
@@ -933,14 +985,21 @@ def turn_gradients(links, now, then, moved):
     if kc == 0:
         return bad
     r, e, dead, coef = links.recv[:kc], links.emit[:kc], links.dead[:kc], links.cluster_coef
+    if body is None:
+        body, rotation = np.zeros(0, dtype=np.int32), np.zeros((0, 3, 3))
     if compiled.ENABLED:
 
         def part(lo, hi):
-            compiled.turn_gradients(r, e, dead, moved, now, then, MIN_FRAME_SINE, coef, bad, lo, hi)
+            compiled.turn_gradients(r, e, dead, moved, now, then, MIN_FRAME_SINE, body, rotation, coef, bad, lo, hi)
 
         compiled.parallel_map(part, kc, 1 << 18)
         return bad
     k = np.flatnonzero(~dead & (moved[r] | moved[e]))
+    if body.size:
+        g = body[r[k]]
+        one = (g >= 0) & (g == body[e[k]])
+        _turn(coef, k[one], rotation[g[one]])
+        k = k[~one]
     F0, s0 = _pair_frames(then, r[k], e[k], np.zeros(k.size, dtype=bool))
     pick = s0 < MIN_FRAME_SINE
     if pick.any():
@@ -948,11 +1007,15 @@ def turn_gradients(links, now, then, moved):
     F1, s1 = _pair_frames(now, r[k], e[k], pick)
     ok = (s0 >= MIN_FRAME_SINE) & (s1 >= MIN_FRAME_SINE)
     bad[k[~ok]] = True
-    k, Q = k[ok], np.einsum("kip,kiq->kpq", F1[ok], F0[ok])
+    _turn(coef, k[ok], np.einsum("kip,kiq->kpq", F1[ok], F0[ok]))
+    return bad
+
+
+def _turn(coef, k, Q):
+    """Turn the gradients of links ``k`` (k,) in ``coef`` (7, 3, m) by ``Q`` (k, 3, 3)."""
     for block in (slice(1, 4), slice(4, 7)):
         g = coef[block][:, :, k].astype(np.float64)  # (3, 3 channels, k)
         coef[block, :, k] = np.einsum("kpq,qck->pck", Q, g)
-    return bad
 
 
 def _pair_frames(src, r, e, pick):

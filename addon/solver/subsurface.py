@@ -33,6 +33,9 @@ _HISTORY_ROWS = 16
 # Growth of the link set by re-tests in place (which refine, never
 # coarsen) beyond which an unbudgeted update links from scratch.
 _REGROWTH = 1.1
+# Live links per node a history row needs before its rigid bodies are
+# looked for (``_bodies``).
+_BODY_LINKS = 4
 HIERARCHIES = ("auto", "clusters", "subdivision")
 
 
@@ -318,14 +321,19 @@ class SubsurfaceSolver:
                     # the ones refined since, so that B is what it was.
                     return self._link()
                 return self._relink_scored(parts, [np.where(p.dead, 0.0, 2.0 * limit) for p in parts], E_node)
-        score = [self._staleness(p, motion, limit) for p in parts]
+        bodies = self._bodies(parts) if self._moved else None
+        score = [self._staleness(p, (*motion, bodies), limit) for p in parts]
         if self._moved:
             # Kept links to cluster receivers turn their gradients with their
-            # ends; those that cannot turn are stale.
+            # ends (within a rigid body since the last solve, with it); those
+            # that cannot turn are stale.
             now, then = lk.components(self.geom), np.ascontiguousarray(history.data[:, history.rows - 1])
             moved = np.any(lk.components(self.geom, np.float32) != then, axis=0)
+            body, _, rotation = bodies
+            n = self.tree.n_nodes
+            last = body[(history.rows - 1) * n : history.rows * n]
             for p, sc in zip(parts, score, strict=True):
-                bad = np.flatnonzero(lk.turn_gradients(p, now, then, moved))
+                bad = np.flatnonzero(lk.turn_gradients(p, now, then, moved, last, rotation))
                 sc[bad] = np.maximum(sc[bad], 2.0 * limit)
         return self._relink_scored(parts, score, E_node)
 
@@ -397,12 +405,29 @@ class SubsurfaceSolver:
 
     def _staleness(self, links, motion, limit, idx=None):
         """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
-        (``links.link_staleness``; ``motion``: ``History.motion`` and its
-        ``links.motion_reach``)."""
+        (``links.link_staleness``; ``motion``: ``History.motion``, its
+        ``links.motion_reach`` and optionally ``_bodies``)."""
         at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
-        args = (self.geom, self._corners(), self._history, *motion, r, e, epoch, idx, links.bounds)
-        return lk.link_staleness(*args, self.material, limit)
+        args = (self.geom, self._corners(), self._history, *motion[:2], r, e, epoch, idx, links.bounds)
+        return lk.link_staleness(*args, self.material, limit, *motion[2:])
+
+    def _bodies(self, parts):
+        """The rigid bodies of the motion since each history row that
+        ``_BODY_LINKS`` live links per node or more come from (finding a
+        row's bodies costs about what testing that many links does), for
+        ``_staleness``: a corner may stray from its body's fit by what would
+        make a link's staleness the limit at the closest it can be (``z_r``
+        apart), and a normal turn by that over ``z_v``; each link gets the
+        bound of its body's actual slack."""
+        history, n = self._history, self.tree.n_nodes
+        live = history.live  # as the last solve left them, if it kept these rows
+        if live is None or live.shape[0] != history.rows:
+            live = history.uses(parts)
+        rows = np.flatnonzero(live >= _BODY_LINKS * n).tolist()
+        m = self.material
+        delta = self._stale_limit / (3.0 / float(m.z_r.min()) + float(m.sigma_tr.max()))
+        return history.bodies(self.tree, self.geom, self._corners(), rows, delta, delta / float(m.z_v.max()))
 
     def _corners(self):
         """The leaf triangles' corners (9, L) float32, mm, in tree order (as

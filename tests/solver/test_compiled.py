@@ -340,7 +340,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     used = ["link_badness", "round_write", "round_write_runs", "arrange", "far_coefficients",
             "form_factor", "gather", "push_down", "staleness", "turn_gradients", "face_frames", "point_scale",
             "project_perspective", "rasterize_depth", "shadow_visibility", "light_sum", "pull_up",
-            "scatter_columns"]  # fmt: skip
+            "scatter_columns", "rigid_bodies", "epoch_count"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
@@ -503,3 +503,79 @@ def test_parallel_map_raises_a_piece_error_after_every_piece_ran():
     with pytest.raises(ZeroDivisionError, match="piece 3"):
         compiled.parallel_map(piece, 10_000, 1_000)
     assert sorted(calls) == list(range(0, 10_000, 1_000))
+
+
+def test_rigid_bodies_match(monkeypatch):
+    """``rigid.bodies`` (Horn's fit, depth first per subtree) and its numpy
+    code (Kabsch's SVD, level by level): the same bodies, slack and turns."""
+    from addon.solver import rigid
+
+    from .test_rigid import _four_balls, _inputs
+
+    v, w, f, _, _ = _four_balls(noise=1e-4)
+    tree = build_cluster_tree(v, f)
+    (P0, N0), (P1, N1) = _inputs(tree, v, f), _inputs(tree, w, f)
+    a, b = both(monkeypatch, lambda: rigid.bodies(tree, P0, P1, N0, N1, 1e-3, 6e-4))
+    assert np.array_equal(a[0], b[0]) and a[1].shape[0] == 2
+    np.testing.assert_allclose(a[1], b[1], rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(a[2], b[2], atol=1e-9)
+
+
+def test_staleness_with_rigid_bodies_matches(monkeypatch):
+    """After two balls turn as rigid bodies (one jittered by 1e-4 mm), the
+    staleness with their bodies' bound: the kernel's and the numpy code's
+    agree, the bound decides many links, and the stale links are those of
+    the per-link test alone."""
+    from .test_rigid import _four_balls
+
+    v, w, f, _, _ = _four_balls(noise=1e-4)
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    s.face_radiosity(sun(v, f))
+    s.update_geometry(w)
+    links, limit = s._links[0], 0.01
+    motion = s._history.motion(s.geom, s.material)
+    motion = (motion, lk.motion_reach(motion, s.material))
+    bodies = s._history.bodies(s.tree, s.geom, s._corners(), [0], 1e-3, 6e-4)
+    a, b = both(monkeypatch, lambda: s._staleness(links, (*motion, bodies), limit))
+    np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
+    assert np.array_equal(a > limit, b > limit)
+    alone = s._staleness(links, motion, limit)
+    assert np.array_equal(a > limit, alone > limit)
+    assert np.count_nonzero(a != alone) > 0.1 * links.count
+    assert 0 < np.count_nonzero(a > limit) < a.size
+
+
+def test_turned_gradients_with_rigid_bodies_match(monkeypatch):
+    """The turn of gradients within a rigid body by the body's rotation:
+    the kernel's and the numpy code's agree, and both are what the pair
+    frames give, to float32 rounding."""
+    from .test_rigid import _four_balls
+
+    v, w, f, _, _ = _four_balls()
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    s.face_radiosity(sun(v, f))
+    s.update_geometry(w)
+    links, then = s._links[0], np.ascontiguousarray(s._history.data[:, 0])
+    moved = np.any(lk.components(s.geom, np.float32) != then, axis=0)
+    body, _, rotation = s._history.bodies(s.tree, s.geom, s._corners(), [0], 1e-3, 6e-4)
+
+    def turned(*bodies):
+        copy = dataclasses.replace(links, cluster_coef=links.cluster_coef.copy())
+        return copy.cluster_coef, lk.turn_gradients(copy, lk.components(s.geom), then, moved, *bodies)
+
+    (coef_a, bad_a), (coef_b, bad_b) = both(monkeypatch, lambda: turned(body, rotation))
+    assert np.array_equal(bad_a, bad_b)
+    scale = np.abs(coef_b).max()
+    np.testing.assert_allclose(coef_a, coef_b, rtol=1e-5, atol=1e-6 * scale)
+    coef_frames, bad_frames = turned()
+    within = np.zeros(links.cluster_coef.shape[2], dtype=bool)
+    kc = int(links.bounds[2])
+    within[:kc] = (body[links.recv[:kc]] >= 0) & (body[links.recv[:kc]] == body[links.emit[:kc]])
+    assert within.sum() > 1000
+    assert not np.allclose(coef_a[:, :, within], links.cluster_coef[:, :, within])
+    # Where the frames are ill-defined the links are refused (and recomputed);
+    # the body turns them all.
+    assert np.all(~bad_a[within[:kc]]) and bad_frames[within[:kc]].any()
+    turnable = np.ones(within.shape[0], dtype=bool)
+    turnable[:kc] = ~bad_frames
+    np.testing.assert_allclose(coef_a[:, :, turnable], coef_frames[:, :, turnable], rtol=1e-4, atol=1e-5 * scale)
