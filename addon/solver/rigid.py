@@ -7,7 +7,7 @@ ends changes no distance or angle between them), so the incremental mode's
 staleness takes a bound from the body's fit (``rigid_bound``) instead of
 testing the link's ends (``links.relative_staleness``). An armature moves
 most of a character this way: bones carry the vertices weighted to them
-alone. On a posed Suzanne, 1.38M of the 1.62M links whose ends moved were
+alone. On a posed Suzanne, 1.26M of the 1.62M links whose ends moved were
 within one body.
 
 Bodies are found top-down: a node whose leaves' corners all lie within
