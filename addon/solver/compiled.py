@@ -1412,13 +1412,14 @@ def renumber_epochs(epoch, dead, renumber):
 @_jit
 def scatter_columns(store, at, values):
     """``store[:, :, at] = values`` for ``store`` (c, 3, k) and ``values``
-    (c, 3, j): numpy's fancy assignment makes a pass per row (21 for
-    coefficients with gradients) over the indices."""
-    for i in range(at.shape[0]):
-        a = at[i]
-        for q in range(store.shape[0]):
-            for ch in range(3):
-                store[q, ch, a] = values[q, ch, i]
+    (c, 3, j), ``at`` ascending: row by row, so that the writes of a pass
+    go up one row (a pose's scatters, measured: 11-13 ms row by row, 31-32
+    link by link, whose 21 rows are written at once, 50 by numpy)."""
+    for q in range(store.shape[0]):
+        for ch in range(3):
+            row, source = store[q, ch], values[q, ch]
+            for i in range(at.shape[0]):
+                row[at[i]] = source[i]
 
 
 @_jit
@@ -1514,8 +1515,10 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
     ``hist_corners`` (9, rows L): leaf triangles; ``body`` (rows n) each
     node's rigid body since each row, ``slack`` (G, 2) theirs
     (``rigid.bodies``; both empty: none), whose bound (``rigid.rigid_bound``)
-    stands in for the relative test where it is small enough."""
+    stands in for the relative test where it is small enough. Returns how
+    many links that bound decided."""
     n, L = radius.shape[0], corners.shape[1]
+    decided = 0
     for i in range(r.shape[0]):
         a, b = r[i], e[i]
         score = reach[a] + reach[b]
@@ -1535,6 +1538,7 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
                 if g >= 0 and g == body[row * n + b]:
                     score = _rigid_bound(slack[g, 0], slack[g, 1], d, radius[a], radius[b], z_r, z_v, sigma,
                                          at >= near_from)
+                    decided += score <= limit
             if score > limit:
                 ta, tb = row * n + a, row * n + b
                 dist1, pa1, pb1, nn1 = _rigid(now[0, a], now[1, a], now[2, a], now[3, a], now[4, a], now[5, a],
@@ -1551,7 +1555,7 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
                     m += _shape_change(corners, b, hist_corners, row * L + b, now, a, then, ta)
                 score = (3.0 / scale + sigma) * m
         out[i] = score
-    return out
+    return decided
 
 
 @_jit

@@ -796,7 +796,9 @@ class History:
         ``rows`` (list of int; the others get none) to ``geom`` and
         ``corners`` (9, L) now: each node's body since each row (rows n,)
         int32, numbered across rows (-1: none), their slack (G, 2) and their
-        rotations (G, 3, 3)."""
+        rotations (G, 3, 3); with no rows, all three empty."""
+        if not rows:
+            return np.zeros(0, dtype=np.int32), np.zeros((0, 2)), np.zeros((0, 3, 3))
         n = geom.radius.shape[0]
         body = np.full((self.rows, n), -1, dtype=np.int32)
         now = components(geom, np.float32)
@@ -853,26 +855,28 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
     (``rigid.rigid_bound``) if it is within ``limit``, else
     ``relative_staleness`` (cluster receivers' gradients then follow the
     pair's turn, ``turn_gradients``). ``corners`` (9, L) float32: the leaf
-    triangles now (a row of ``History.corners``)."""
+    triangles now (a row of ``History.corners``). Returns the scores and how
+    many of them are a body's bound."""
     body, slack = (np.zeros(0, np.int32), np.zeros((0, 2))) if bodies is None else bodies[:2]
     if compiled.ENABLED:
         z_r, z_v, sigma = float(material.z_r.min()), float(material.z_v.max()), float(material.sigma_tr.max())
         now = components(geom, np.float32)
         then, hist_corners = history.data.reshape(7, -1), history.corners.reshape(9, -1)
         given = np.zeros(0, np.int64) if position is None else position
-        score = np.empty(r.shape[0])
+        score, decided = np.empty(r.shape[0]), []
 
         def part(lo, hi):
-            compiled.staleness(
+            decided.append(compiled.staleness(
                 reach, motion, geom.radius, geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
                 given[lo:hi] if given.size else given, lo, int(bounds[4]), now, then, corners,
                 hist_corners, body, slack, z_r, z_v, sigma, float(limit), score[lo:hi],
-            )  # fmt: skip
+            ))  # fmt: skip
 
         compiled.parallel_map(part, r.shape[0], 1 << 18)
-        return score
+        return score, sum(decided)
     score = staleness(geom, motion, reach, r, e, epoch, material, limit)
     k = np.flatnonzero(score > limit)
+    decided = 0
     at = k if position is None else position[k]
     if k.size and body.size:
         n = geom.radius.shape[0]
@@ -883,15 +887,16 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
         d = np.sqrt(((np.take(geom.centroid, ri, axis=0) - np.take(geom.centroid, ei, axis=0)) ** 2).sum(axis=1))
         args = (slack[g[one]], d, geom.radius[ri], geom.radius[ei], material, at[one] >= bounds[4])
         bound = rigid.rigid_bound(*args)
-        decided = bound <= limit
-        score[k[one[decided]]] = bound[decided]
+        by_body = bound <= limit
+        decided = int(np.count_nonzero(by_body))
+        score[k[one[by_body]]] = bound[by_body]
         rest = np.ones(k.size, dtype=bool)
-        rest[one[decided]] = False
+        rest[one[by_body]] = False
         k, at = k[rest], at[rest]
     if k.size:
         args = (corners, history, r[k], e[k], epoch[k], material, at >= bounds[4])
         score[k] = relative_staleness(geom, *args)
-    return score
+    return score, decided
 
 
 def staleness(geom, motion, reach, r, e, epoch, material, limit):

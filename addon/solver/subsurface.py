@@ -36,6 +36,12 @@ _REGROWTH = 1.1
 # Live links per node a history row needs before its rigid bodies are
 # looked for (``_bodies``).
 _BODY_LINKS = 4
+# A search for rigid bodies pays when they decide at least this many links
+# per leaf and row searched (its cost, measured: 0.3-1 us per leaf and row,
+# against about 0.1 us per link the per-link test would take); after one
+# that does not, the next ``_BODY_RETRY - 1`` moves look for none.
+_BODY_PAYS = 4
+_BODY_RETRY = 8
 HIERARCHIES = ("auto", "clusters", "subdivision")
 
 
@@ -164,6 +170,7 @@ class SubsurfaceSolver:
         self._linked = 0  # links made by the last link from scratch (``_link``)
         self._linked_vertices = None  # and the vertices it was made for
         self._scores = None  # their staleness, by part (``_relink_scored``)
+        self._body_wait = 0  # moves left before rigid bodies are looked for again
         self._link_stats = {}
         self._geometry_seconds = 0.0
         self._geometry()
@@ -203,16 +210,24 @@ class SubsurfaceSolver:
     # -- links -----------------------------------------------------------------
 
     def _coefficients(self, links, redo=None):
-        """Fill in the coefficients of ``links`` (all, or those where ``redo``
-        (k,) is set); returns the seconds spent on far and on near links."""
+        """Fill in the coefficients of ``links`` (all, or the live links where
+        ``redo`` (k,) is set); returns the seconds spent on far and on near
+        links."""
         seconds = [0.0, 0.0]
         kc = int(links.bounds[2])
+        if redo is not None:
+            todo = np.flatnonzero(redo)
+            cuts = np.searchsorted(todo, links.bounds)
         for run in range(len(lk.RUNS)):
             lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
             # A run whose live links are all redone is computed whole, in
             # place, its dead links zeroed again after.
-            whole = redo is None or bool((redo[lo:hi] | links.dead[lo:hi]).all())
-            idx = slice(lo, hi) if whole else lo + np.flatnonzero(redo[lo:hi])
+            if redo is None:
+                whole = True
+            else:
+                idx = todo[cuts[run] : cuts[run + 1]]
+                whole = idx.size == hi - lo - np.count_nonzero(links.dead[lo:hi])
+            idx = slice(lo, hi) if whole else idx
             r, e = links.recv[idx], links.emit[idx]
             if r.size == 0:
                 continue
@@ -304,11 +319,15 @@ class SubsurfaceSolver:
         if self.update_budget is None:
             if sum(p.count for p in parts) > _REGROWTH * self._linked:
                 return self._link()
-            # Every 64th link first: a whole-mesh deformation re-tests every
-            # link, without scoring them all.
+            # A 64th of the links first, in runs of 64 (every 64th link is
+            # a cache miss each: 16-21 against 7-8 ms on a Suzanne pose): a
+            # whole-mesh deformation re-tests every link, without scoring
+            # them all.
             sample = []
             for p in parts:
-                every = np.arange(0, p.recv.shape[0], 64)
+                k = p.recv.shape[0]
+                every = (np.arange(0, k, 64 * 64)[:, None] + np.arange(64)).ravel()
+                every = every[every < k]
                 sample.append(every[~p.dead[every]])
             hits = sum(
                 int(np.count_nonzero(self._staleness(p, motion, limit, i) > limit))
@@ -321,8 +340,11 @@ class SubsurfaceSolver:
                     # the ones refined since, so that B is what it was.
                     return self._link()
                 return self._relink_scored(parts, [np.where(p.dead, 0.0, 2.0 * limit) for p in parts], E_node)
-        bodies = self._bodies(parts) if self._moved else None
-        score = [self._staleness(p, (*motion, bodies), limit) for p in parts]
+        bodies, rows = self._bodies(parts) if self._moved else (None, 0)
+        decided = []
+        score = [self._staleness(p, (*motion, bodies), limit, decided=decided) for p in parts]
+        if rows and sum(decided) < _BODY_PAYS * self.tree.n_leaves * rows:
+            self._body_wait = _BODY_RETRY - 1
         if self._moved:
             # Kept links to cluster receivers turn their gradients with their
             # ends (within a rigid body since the last solve, with it); those
@@ -344,7 +366,7 @@ class SubsurfaceSolver:
         history = self._history
         limit = self._stale_limit
         stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
-        n_stale = sum(int(m.sum()) for m in stale)
+        n_stale = sum(int(np.count_nonzero(m)) for m in stale)
         # Without a budget every stale link is recomputed, deferred ones included.
         self._deferred = 0
         if self.update_budget is not None:
@@ -403,14 +425,19 @@ class SubsurfaceSolver:
             out.append((idx, pr))
         return out
 
-    def _staleness(self, links, motion, limit, idx=None):
+    def _staleness(self, links, motion, limit, idx=None, decided=None):
         """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
         (``links.link_staleness``; ``motion``: ``History.motion``, its
-        ``links.motion_reach`` and optionally ``_bodies``)."""
+        ``links.motion_reach`` and optionally the bodies of ``_bodies``,
+        in which case the number of links their bound decided is appended
+        to the list ``decided``)."""
         at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
         args = (self.geom, self._corners(), self._history, *motion[:2], r, e, epoch, idx, links.bounds)
-        return lk.link_staleness(*args, self.material, limit, *motion[2:])
+        score, n = lk.link_staleness(*args, self.material, limit, *motion[2:])
+        if decided is not None:
+            decided.append(n)
+        return score
 
     def _bodies(self, parts):
         """The rigid bodies of the motion since each history row that
@@ -419,15 +446,22 @@ class SubsurfaceSolver:
         ``_staleness``: a corner may stray from its body's fit by what would
         make a link's staleness the limit at the closest it can be (``z_r``
         apart), and a normal turn by that over ``z_v``; each link gets the
-        bound of its body's actual slack."""
+        bound of its body's actual slack. Returns them and the number of
+        rows searched: none while ``_body_wait`` counts down after a search
+        that did not pay (``_BODY_PAYS``)."""
         history, n = self._history, self.tree.n_nodes
-        live = history.live  # as the last solve left them, if it kept these rows
-        if live is None or live.shape[0] != history.rows:
-            live = history.uses(parts)
-        rows = np.flatnonzero(live >= _BODY_LINKS * n).tolist()
+        if self._body_wait:
+            self._body_wait -= 1
+            rows = []
+        else:
+            live = history.live  # as the last solve left them, if it kept these rows
+            if live is None or live.shape[0] != history.rows:
+                live = history.uses(parts)
+            rows = np.flatnonzero(live >= _BODY_LINKS * n).tolist()
         m = self.material
         delta = self._stale_limit / (3.0 / float(m.z_r.min()) + float(m.sigma_tr.max()))
-        return history.bodies(self.tree, self.geom, self._corners(), rows, delta, delta / float(m.z_v.max()))
+        bodies = history.bodies(self.tree, self.geom, self._corners(), rows, delta, delta / float(m.z_v.max()))
+        return bodies, len(rows)
 
     def _corners(self):
         """The leaf triangles' corners (9, L) float32, mm, in tree order (as

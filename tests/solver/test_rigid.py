@@ -25,23 +25,23 @@ def _turn(axis, angle):
     return R
 
 
-def _four_balls(noise=0.0):
+def _four_balls(noise=0.0, t=1.0):
     """Four balls 10 mm in radius in a row: the first stays, the second and
     the fourth turn and shift as rigid bodies (differently), the third
-    stretches. Returns vertices before and after, faces, each vertex's ball,
-    and the two rotations; ``noise`` (mm) jitters the second ball after its
-    motion."""
+    stretches, each by ``t`` of its full motion. Returns vertices before and
+    after, faces, each vertex's ball, and the two rotations; ``noise`` (mm)
+    jitters the second ball after its motion."""
     v0, f0 = ball(3, radius=10.0)
     centres = np.array([[0.0, 0.0, 0.0], [24.0, 0.0, 0.0], [48.0, 0.0, 0.0], [72.0, 0.0, 0.0]])
     v = np.concatenate([v0 + c for c in centres])
     f = np.concatenate([f0 + i * len(v0) for i in range(4)])
     which = np.repeat(np.arange(4), len(v0))
-    R1, R3 = _turn(2, 0.6), _turn(0, -0.4)
+    R1, R3 = _turn(2, 0.6 * t), _turn(0, -0.4 * t)
     w = v.copy()
-    w[which == 1] = v0 @ R1.T + centres[1] + [3.0, 1.0, -2.0]
+    w[which == 1] = v0 @ R1.T + centres[1] + np.multiply(t, [3.0, 1.0, -2.0])
     w[which == 1] += np.random.default_rng(3).normal(scale=noise, size=(len(v0), 3))
-    w[which == 2] = v0 * [1.0, 1.0, 1.05] + centres[2]
-    w[which == 3] = v0 @ R3.T + centres[3] + [0.0, -2.0, 1.0]
+    w[which == 2] = v0 * [1.0, 1.0, 1.0 + 0.05 * t] + centres[2]
+    w[which == 3] = v0 @ R3.T + centres[3] + np.multiply(t, [0.0, -2.0, 1.0])
     return v, w, f, which, (R1, R3)
 
 
@@ -116,3 +116,34 @@ def test_no_bodies_where_nothing_moved_rigidly(monkeypatch, kernels):
         (P0, N0), (P1, N1) = _inputs(tree, v, f), _inputs(tree, w, f)
         label, slack, rotation = rigid.bodies(tree, P0, P1, N0, N1, 1e-3, 6e-4)
         assert np.all(label == -1) and slack.shape == (0, 2) and rotation.shape == (0, 3, 3)
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+def test_bodies_are_looked_for_while_they_pay(monkeypatch, kernels):
+    """Poses that turn two balls whole search for bodies at every move (the
+    bodies decide more links than the search costs); poses that only
+    stretch a ball search once, find none, and skip the next moves
+    (``_BODY_RETRY``)."""
+    if kernels and not compiled.ENABLED:
+        pytest.skip("numba is not importable here: the numpy code is tested by the other case")
+    monkeypatch.setattr(compiled, "ENABLED", kernels)
+    searched = []
+    real = lk.History.bodies
+
+    def bodies(self, tree, geom, corners, rows, delta, turn):
+        searched.append(len(rows))
+        return real(self, tree, geom, corners, rows, delta, turn)
+
+    monkeypatch.setattr(lk.History, "bodies", bodies)
+    v, _, f, which, _ = _four_balls()
+    turned = [_four_balls(t=t)[1] for t in (0.25, 0.5, 0.75, 1.0)]
+    stretched = [np.where((which == 2)[:, None], p, v) for p in turned]
+    E = sun(v, f)
+    for poses, expect in ((turned, [1, 1, 1, 1]), (stretched, [1, 0, 0, 0])):
+        searched.clear()
+        s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+        s.face_radiosity(E)
+        for p in poses:
+            s.update_geometry(p)
+            s.face_radiosity(E)
+        assert [min(k, 1) for k in searched] == expect, searched
