@@ -524,8 +524,9 @@ def test_rigid_bodies_match(monkeypatch):
 def test_staleness_with_rigid_bodies_matches(monkeypatch):
     """After two balls turn as rigid bodies (one jittered by 1e-4 mm), the
     staleness with their bodies' bound: the kernel's and the numpy code's
-    agree, the bound decides many links, and the stale links are those of
-    the per-link test alone."""
+    agree, on the scores and on how many the bound decided, the bound
+    decides many links, and the stale links are those of the per-link test
+    alone."""
     from .test_rigid import _four_balls
 
     v, w, f, _, _ = _four_balls(noise=1e-4)
@@ -536,11 +537,13 @@ def test_staleness_with_rigid_bodies_matches(monkeypatch):
     motion = s._history.motion(s.geom, s.material)
     motion = (motion, lk.motion_reach(motion, s.material))
     bodies = s._history.bodies(s.tree, s.geom, s._corners(), [0], 1e-3, 6e-4)
-    a, b = both(monkeypatch, lambda: s._staleness(links, (*motion, bodies), limit))
+    decided = []
+    a, b = both(monkeypatch, lambda: s._staleness(links, (*motion, bodies), limit, decided=decided))
     np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
     assert np.array_equal(a > limit, b > limit)
     alone = s._staleness(links, motion, limit)
     assert np.array_equal(a > limit, alone > limit)
+    assert decided[0] == decided[1] > 0.1 * links.count
     assert np.count_nonzero(a != alone) > 0.1 * links.count
     assert 0 < np.count_nonzero(a > limit) < a.size
 
