@@ -1503,7 +1503,7 @@ def _rigid(x0, x1, x2, m0, m1, m2, y0, y1, y2, n0, n1, n2):
 # fmt: off
 @_jit
 def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, near_from, now, then, corners,
-              hist_corners, body, slack, z_r, z_v, sigma, limit, out):
+              hist_corners, body, slack, z_r, z_v, sigma, limit, exact, out):
 # fmt: on
     """``links.link_staleness``: ``links.staleness`` of each link, and for
     links that it finds stale, ``links.relative_staleness`` instead (near
@@ -1515,8 +1515,10 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
     ``hist_corners`` (9, rows L): leaf triangles; ``body`` (rows n) each
     node's rigid body since each row, ``slack`` (G, 2) theirs
     (``rigid.bodies``; both empty: none), whose bound (``rigid.rigid_bound``)
-    stands in for the relative test where it is small enough. Returns how
-    many links that bound decided."""
+    stands in for the relative test where it is small enough. Unless
+    ``exact``, a link whose distance and radii alone make it stale takes
+    their part of the relative test as its score (still above ``limit``).
+    Returns how many links the bodies' bound decided."""
     n, L = radius.shape[0], corners.shape[1]
     decided = 0
     for i in range(r.shape[0]):
@@ -1550,6 +1552,9 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
                 ra0, rb0 = np.float64(then[6, ta]), np.float64(then[6, tb])
                 scale = max(dist1, ra1 + rb1 + z_r)
                 m = abs(dist1 - dist0) + abs(ra1 - ra0) + abs(rb1 - rb0)
+                if not exact and (3.0 / scale + sigma) * m > limit:
+                    out[i] = (3.0 / scale + sigma) * m
+                    continue
                 m += z_v * ((abs(pa1 - pa0) + abs(pb1 - pb0)) / scale + abs(nn1 - nn0))
                 if at >= near_from:
                     m += _shape_change(corners, b, hist_corners, row * L + b, now, a, then, ta)

@@ -846,7 +846,9 @@ def motion_reach(motion, material):
     return (3.0 / float(material.z_r.min()) + float(material.sigma_tr.max())) * motion.max(axis=0)
 
 
-def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position, bounds, material, limit, bodies=None):
+def link_staleness(
+    geom, corners, history, motion, reach, r, e, epoch, position, bounds, material, limit, bodies=None, exact=True
+):
     """Staleness (k,) of links (r, e, epoch (k,) each) of a ``Links`` with
     run ``bounds``, at ``position`` (k,) in it (None: all of it, in order):
     from each end's motion (``staleness``; ``reach``: ``motion_reach``), and for links that this finds
@@ -855,7 +857,10 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
     (``rigid.rigid_bound``) if it is within ``limit``, else
     ``relative_staleness`` (cluster receivers' gradients then follow the
     pair's turn, ``turn_gradients``). ``corners`` (9, L) float32: the leaf
-    triangles now (a row of ``History.corners``). Returns the scores and how
+    triangles now (a row of ``History.corners``). Unless ``exact``, a link
+    that the relative test's change of distance and radii alone makes stale
+    scores that part of it: the stale links are the same, their scores lower
+    (what a budget ranks by wants them ``exact``). Returns the scores and how
     many of them are a body's bound."""
     body, slack = (np.zeros(0, np.int32), np.zeros((0, 2))) if bodies is None else bodies[:2]
     if compiled.ENABLED:
@@ -869,7 +874,7 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
             decided.append(compiled.staleness(
                 reach, motion, geom.radius, geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
                 given[lo:hi] if given.size else given, lo, int(bounds[4]), now, then, corners,
-                hist_corners, body, slack, z_r, z_v, sigma, float(limit), score[lo:hi],
+                hist_corners, body, slack, z_r, z_v, sigma, float(limit), exact, score[lo:hi],
             ))  # fmt: skip
 
         compiled.parallel_map(part, r.shape[0], 1 << 18)
@@ -895,7 +900,7 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
         k, at = k[rest], at[rest]
     if k.size:
         args = (corners, history, r[k], e[k], epoch[k], material, at >= bounds[4])
-        score[k] = relative_staleness(geom, *args)
+        score[k] = relative_staleness(geom, *args, None if exact else limit)
     return score, decided
 
 
@@ -925,7 +930,7 @@ def staleness(geom, motion, reach, r, e, epoch, material, limit):
     return out
 
 
-def relative_staleness(geom, corners, history, r, e, epoch, material, near):
+def relative_staleness(geom, corners, history, r, e, epoch, material, near, limit=None):
     """Like ``staleness``, but from how the two ends moved relative to each
     other, since a rigid motion of both leaves a link's value as it was (and
     turns a cluster receiver's gradients with it: ``turn_gradients``). The
@@ -936,7 +941,9 @@ def relative_staleness(geom, corners, history, r, e, epoch, material, near):
     triangle, it adds the change of the emitter's corners' distances and
     heights from the receiver and of its edges, so that a triangle's own
     shear, or a turn in its plane, counts. ``corners`` (9, L) float32: the
-    leaf triangles now, as a row of ``History.corners``."""
+    leaf triangles now, as a row of ``History.corners``. With a ``limit``,
+    links whose change of distance and radii alone exceeds it score that
+    part (``link_staleness``)."""
     n = history.data.shape[2]
     row = epoch.astype(np.int64) * n
     now, then = components(geom, np.float32), history.data.reshape(7, -1)
@@ -952,12 +959,15 @@ def relative_staleness(geom, corners, history, r, e, epoch, material, near):
     z = np.float32(material.z_v.max())
     scale = np.maximum(d1, r1 + e1 + np.float32(material.z_r.min()))
     m = np.abs(d1 - d0) + np.abs(r1 - r0) + np.abs(e1 - e0)
+    log_derivative = 3.0 / scale + np.float32(material.sigma_tr.max())
+    part = log_derivative * m
     m += z * ((np.abs(Nd1 - Nd0) + np.abs(nd1 - nd0)) / scale + np.abs(Nn1 - Nn0))
     k = np.flatnonzero(near)
     if k.size:
         receiver = [[c[k] for c in end] for end in ends[0]]
         m[k] += _corner_change(corners, history, e[k], epoch[k].astype(np.int64), receiver)
-    return (3.0 / scale + np.float32(material.sigma_tr.max())) * m
+    score = log_derivative * m
+    return score if limit is None else np.where(part > limit, part, score)
 
 
 # Below this sine between a receiver's normal and the vector that fixes its

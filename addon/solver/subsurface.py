@@ -430,11 +430,14 @@ class SubsurfaceSolver:
         (``links.link_staleness``; ``motion``: ``History.motion``, its
         ``links.motion_reach`` and optionally the bodies of ``_bodies``,
         in which case the number of links their bound decided is appended
-        to the list ``decided``)."""
+        to the list ``decided``). Exact scores only with an update budget,
+        which ranks by them."""
         at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
         args = (self.geom, self._corners(), self._history, *motion[:2], r, e, epoch, idx, links.bounds)
-        score, n = lk.link_staleness(*args, self.material, limit, *motion[2:])
+        bodies = motion[2] if len(motion) > 2 else None
+        exact = self.update_budget is not None
+        score, n = lk.link_staleness(*args, self.material, limit, bodies, exact)
         if decided is not None:
             decided.append(n)
         return score

@@ -291,6 +291,34 @@ def test_staleness_matches(monkeypatch):
     np.testing.assert_allclose(d, b[some], rtol=1e-12)
 
 
+def test_staleness_without_a_budget_keeps_the_stale_set(monkeypatch):
+    """Without an update budget the relative test stops at the ends'
+    change of distance and radii where that alone makes a link stale: the
+    same stale links as the exact scores a budget ranks by, lower scores
+    for many of them and the same scores for the others, in the kernel and
+    in the numpy code alike."""
+    v, f = ball(4)
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    s.face_radiosity(sun(v, f))
+    bent = v.copy()
+    top = v[:, 2] > 20
+    bent[top, 0] += 0.05 * (v[top, 2] - 20)
+    s.update_geometry(bent)
+    links, limit = s._links[0], 0.01
+    motion = s._history.motion(s.geom, s.material)
+    motion = (motion, lk.motion_reach(motion, s.material))
+    a, b = both(monkeypatch, lambda: s._staleness(links, motion, limit))
+    s.update_budget = 10**9
+    c, d = both(monkeypatch, lambda: s._staleness(links, motion, limit))
+    for inexact, exact in ((a, c), (b, d)):
+        stale = exact > limit
+        assert np.array_equal(inexact > limit, stale)
+        assert np.array_equal(inexact[~stale], exact[~stale])
+        assert np.all(inexact[stale] <= exact[stale] * (1 + 1e-6))
+        assert np.count_nonzero(inexact < 0.99 * exact) > 0.3 * np.count_nonzero(stale)
+    np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
+
+
 @pytest.mark.parametrize("mode", ["render", "incremental", "on-the-fly"])
 def test_solver_matches(monkeypatch, mode):
     """The whole solve, first and after a deformation: the same links, and
