@@ -268,9 +268,9 @@ def test_pull_up_matches(monkeypatch, scene):
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
 
-def test_staleness_matches(monkeypatch):
-    """The incremental mode's staleness scores after a pose (single
-    precision components in both)."""
+def _bent_ball():
+    """An incremental solver after the top of a ball bent, its links and
+    their motion (``History.motion``, ``links.motion_reach``)."""
     v, f = ball(4)
     s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
     s.face_radiosity(sun(v, f))
@@ -278,11 +278,16 @@ def test_staleness_matches(monkeypatch):
     top = v[:, 2] > 20
     bent[top, 0] += 0.05 * (v[top, 2] - 20)
     s.update_geometry(bent)
-    links = s._links[0]
     motion = s._history.motion(s.geom, s.material)
-    motion = (motion, lk.motion_reach(motion, s.material))
-    a, b = both(monkeypatch, lambda: s._staleness(links, motion, 0.01))
+    return s, s._links[0], (motion, lk.motion_reach(motion, s.material))
+
+
+def test_staleness_matches(monkeypatch):
+    """The incremental mode's staleness scores after a pose (single
+    precision components in both)."""
+    s, links, motion = _bent_ball()
     limit = 0.01
+    a, b = both(monkeypatch, lambda: s._staleness(links, motion, limit))
     assert 0 < np.count_nonzero(a > limit) < a.size
     np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
     some = np.arange(0, a.size, 7)
@@ -297,16 +302,8 @@ def test_staleness_without_a_budget_keeps_the_stale_set(monkeypatch):
     same stale links as the exact scores a budget ranks by, lower scores
     for many of them and the same scores for the others, in the kernel and
     in the numpy code alike."""
-    v, f = ball(4)
-    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
-    s.face_radiosity(sun(v, f))
-    bent = v.copy()
-    top = v[:, 2] > 20
-    bent[top, 0] += 0.05 * (v[top, 2] - 20)
-    s.update_geometry(bent)
-    links, limit = s._links[0], 0.01
-    motion = s._history.motion(s.geom, s.material)
-    motion = (motion, lk.motion_reach(motion, s.material))
+    s, links, motion = _bent_ball()
+    limit = 0.01
     a, b = both(monkeypatch, lambda: s._staleness(links, motion, limit))
     s.update_budget = 10**9
     c, d = both(monkeypatch, lambda: s._staleness(links, motion, limit))
