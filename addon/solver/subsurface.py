@@ -37,8 +37,8 @@ _REGROWTH = 1.1
 # looked for (``_bodies``).
 _BODY_LINKS = 4
 # A search for rigid bodies pays when they decide at least this many links
-# per leaf and row searched (its cost, measured: 0.3-1 us per leaf and row,
-# against about 0.1 us per link the per-link test would take); after one
+# per leaf and row searched (its cost, measured: 0.1-1.3 us per leaf and
+# row, against 0.06-0.1 us per link the per-link test would take); after one
 # that does not, the next ``_BODY_RETRY - 1`` moves look for none.
 _BODY_PAYS = 4
 _BODY_RETRY = 8
