@@ -93,6 +93,10 @@ class Material:
     def __setattr__(self, name, value):
         raise AttributeError("Material is immutable; make a new one")
 
+    def __reduce__(self):
+        """Pickled by its coefficients (``__setattr__`` refuses the default way)."""
+        return (Material, (self.sigma_s_prime, self.sigma_a, self.eta))
+
     @classmethod
     def preset(cls, name):
         """The measured material ``name`` (a key of ``PRESETS``), eta = 1.3."""

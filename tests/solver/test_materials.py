@@ -1,3 +1,5 @@
+import pickle
+
 import numpy as np
 import pytest
 
@@ -103,3 +105,12 @@ def test_materials_are_immutable_values():
     with pytest.raises(ValueError):
         a.z_v[0] = 1.0
     assert a.sigma_tr is a.sigma_tr
+
+
+def test_materials_pickle_as_equal_values():
+    a = Material([1.2, 1.5, 2.0], [0.01, 0.02, 0.05], 1.4)
+    b = pickle.loads(pickle.dumps(a))
+    assert b == a and b is not a
+    assert np.array_equal(b.z_v, a.z_v) and np.array_equal(b.sigma_tr, a.sigma_tr)
+    with pytest.raises(AttributeError):
+        b.eta = 1.5
