@@ -651,7 +651,7 @@ def _edge(lo, hi, beta, log_tol, expo, c, cut, g_form, p0, p1, p2, p3, margin):
     return total, lo, min(hi, -cut), max(lo, cut), hi
 
 
-_PAIRS = 32
+_PAIRS = 64
 _SQRT2, _TAN_PI8, _TINY64, _HUGE64 = math.sqrt(2.0), math.sqrt(2.0) - 1.0, 2.3e-308, 1.7e308
 _INV_ODD = np.array([1.0 / (2 * i + 1) for i in range(9)])
 _ATAN_SERIES = np.array([(-1.0) ** i / (2 * i + 1) for i in range(11)])
@@ -725,10 +725,14 @@ def _atan2_into(y, x, out, n):
 
 
 @_jit
-def _seven_points(n, s, sigma, weight, x, ex, out, bits):
-    """``out[:n] = weight * dipole.pole_term(s, 1, sigma)`` (each (n,)),
-    vectorised: the points of the near poles that take the 7-point rule,
-    side by side (``x``, ``ex`` (n,) and ``bits`` (2, n) int64 scratch)."""
+def _seven_points(n, s2, sigma, weight, x, ex, out, bits):
+    """``out[:n] = weight * dipole.pole_term(s, 1, sigma)`` with ``s = sqrt(s2)``
+    (each (n,); ``s2`` becomes ``s``), vectorised: the points of the near
+    poles that take the 7-point rule, side by side (``x``, ``ex`` (n,) and
+    ``bits`` (2, n) int64 scratch)."""
+    s = s2
+    for j in range(n):
+        s[j] = math.sqrt(s2[j])
     for j in range(n):
         x[j] = sigma[j] * s[j]
     _exp_into(x, ex, bits, n)
@@ -952,11 +956,16 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     at a time; then each pole's distances and choice of method are loops of
     plain arithmetic over the block's pairs, which vectorise, into lanes at
     fixed places (pole p of the block's pair ib at ``p * _PAIRS + ib``). The
-    poles that take the 7-point rule (their points' distances) and those
-    that take the series form (most) then run side by side
-    (``_seven_points``; ``_series_block``, which leaves out the other
-    lanes); the others take the quadrature, or a point sample for a
-    degenerate triangle; a series that fails takes the quadrature."""
+    poles that take the 7-point rule and those that take the series form
+    (most) then run side by side: the 7 points' squared distances, made
+    once per pair for all its poles (``_seven_points`` takes the roots
+    and the kernel); the series lanes (``_series_block``), gathered first
+    unless they are most of the block's (the series costs per lane: a
+    block of 7-point poles paid for all its lanes, and pairs of the 7-point
+    rule cost 1.8x the series' pairs, 0.7 against 0.4 us). The others take
+    the quadrature, or a point sample for a degenerate triangle; a series
+    that fails takes the quadrature. 64 pairs a block: 3-10% faster than
+    32 (the same values)."""
     P = _PAIRS
     lanes = 6 * P
     V = np.empty((3, 3))
@@ -979,6 +988,15 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     D_s = np.empty((series_max_terms + 2, lanes))
     x_in, bits = np.empty(lanes), np.empty((2, 7 * lanes), np.int64)
     seven_pair, seven_pole = np.empty(lanes, np.int64), np.empty(lanes, np.int64)
+    # Per pair, the 7 points' squared distances to the receiver's centroid and
+    # their heights along its normal, made once for all its poles (``seven_done``).
+    seven_qq, seven_qn, seven_done = np.empty((P, 7)), np.empty((P, 7)), np.zeros(P)
+    # The series lanes, gathered first (``series_lane``): the others take no part.
+    series_lane = np.empty(lanes, np.int64)
+    s_R, s_t1, s_L = np.zeros((3, lanes)), np.zeros((3, lanes)), np.zeros((3, lanes))
+    s_lane = np.zeros((6, lanes))
+    s_h, s_sg, s_far, s_area, s_use, s_value = s_lane[0], s_lane[1], s_lane[2], s_lane[3], s_lane[4], s_lane[5]
+    s_use[:] = 1.0
     by_point = np.empty((6, 7 * lanes))
     point_s, point_sg, point_w, point_x, point_ex, point_v = by_point[0], by_point[1], by_point[2], by_point[3], \
         by_point[4], by_point[5]
@@ -1074,6 +1092,8 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
             for ib in range(n_pairs, P):
                 lane_use[lo + ib] = 0.0
         n7 = 0
+        for ib in range(n_pairs):
+            seven_done[ib] = 0.0
         for p in range(6):
             c, zp, sg = offset[p], z[p], sigma[p]
             for ib in range(n_pairs):
@@ -1092,15 +1112,20 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                     I[ib, p] = p_area[ib] * _pole_term(s, zp, sg)
                 elif rule == 1.0:
                     h, h_true = lane_h[j], p_H0[ib] + p_HN[ib] * c
+                    if seven_done[ib] == 0.0:
+                        seven_done[ib] = 1.0
+                        for q in range(7):
+                            ba, bb = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
+                            bc = 1.0 - ba - bb
+                            q0 = ba * triangles[t, 0, 0] + bb * triangles[t, 1, 0] + bc * triangles[t, 2, 0] - x0
+                            q1 = ba * triangles[t, 0, 1] + bb * triangles[t, 1, 1] + bc * triangles[t, 2, 1] - x1
+                            q2 = ba * triangles[t, 0, 2] + bb * triangles[t, 1, 2] + bc * triangles[t, 2, 2] - x2
+                            seven_qq[ib, q] = q0 * q0 + q1 * q1 + q2 * q2
+                            seven_qn[ib, q] = q0 * N0 + q1 * N1 + q2 * N2
                     for q in range(7):
-                        ba, bb = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
-                        bc = 1.0 - ba - bb
-                        q0 = ba * triangles[t, 0, 0] + bb * triangles[t, 1, 0] + bc * triangles[t, 2, 0] - x0
-                        q1 = ba * triangles[t, 0, 1] + bb * triangles[t, 1, 1] + bc * triangles[t, 2, 1] - x1
-                        q2 = ba * triangles[t, 0, 2] + bb * triangles[t, 1, 2] + bc * triangles[t, 2, 2] - x2
-                        s2 = q0 * q0 + q1 * q1 + q2 * q2 - 2.0 * c * (q0 * N0 + q1 * N1 + q2 * N2) + c * c
+                        s2 = seven_qq[ib, q] - 2.0 * c * seven_qn[ib, q] + c * c
                         at = 7 * n7 + q
-                        point_s[at] = math.sqrt(s2 + h * h - h_true * h_true)
+                        point_s[at] = s2 + h * h - h_true * h_true
                         point_sg[at], point_w[at] = sg, p_area[ib] * TRIANGLE_W[q] * zp
                     seven_pair[n7], seven_pole[n7] = ib, p
                     n7 += 1
@@ -1116,8 +1141,24 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                 for q in range(7 * j, 7 * j + 7):
                     total += point_v[q]
                 I[seven_pair[j], seven_pole[j]] = total
-        _series_block(lanes, lane_use, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol,
-                      series_max_terms, work, D_s, x_in, bits, lane_value)  # fmt: skip
+        n_s = 0
+        for j in range(lanes):
+            if lane_use[j] > 0.0:
+                series_lane[n_s] = j
+                n_s += 1
+        if 4 * n_s > 3 * lanes:
+            _series_block(lanes, lane_use, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol,
+                          series_max_terms, work, D_s, x_in, bits, lane_value)  # fmt: skip
+        elif n_s:
+            for i in range(n_s):
+                j = series_lane[i]
+                for k in range(3):
+                    s_R[k, i], s_t1[k, i], s_L[k, i] = lane_R[k, j], lane_t1[k, j], lane_L[k, j]
+                s_h[i], s_sg[i], s_far[i], s_area[i] = lane_h[j], lane_sg[j], lane_far[j], lane_area[j]
+            _series_block(n_s, s_use, s_R, s_t1, s_L, s_h, s_sg, s_far, s_area, tol, series_max_terms, work, D_s,
+                          x_in, bits, s_value)  # fmt: skip
+            for i in range(n_s):
+                lane_value[series_lane[i]] = s_value[i]
         for p in range(6):
             for ib in range(n_pairs):
                 j = p * P + ib

@@ -215,19 +215,14 @@ class SubsurfaceSolver:
         links."""
         seconds = [0.0, 0.0]
         kc = int(links.bounds[2])
-        if redo is not None:
-            todo = np.flatnonzero(redo)
-            cuts = np.searchsorted(todo, links.bounds)
         for run in range(len(lk.RUNS)):
             lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
-            # A run whose live links are all redone is computed whole, in
-            # place, its dead links zeroed again after.
-            if redo is None:
-                whole = True
-            else:
-                idx = todo[cuts[run] : cuts[run + 1]]
-                whole = idx.size == hi - lo - np.count_nonzero(links.dead[lo:hi])
-            idx = slice(lo, hi) if whole else idx
+            # A run whose live links are all redone (``redo`` holds live
+            # links only) is computed whole, in place, its dead links zeroed
+            # again after; the others' indices are found (a whole-mesh
+            # deformation's took 9 ms a solve at 32K).
+            whole = redo is None or np.count_nonzero(redo[lo:hi]) == hi - lo - np.count_nonzero(links.dead[lo:hi])
+            idx = slice(lo, hi) if whole else lo + np.flatnonzero(redo[lo:hi])
             r, e = links.recv[idx], links.emit[idx]
             if r.size == 0:
                 continue
