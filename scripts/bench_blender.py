@@ -59,7 +59,7 @@ def scene(levels, triangles, mode, tolerance=None):
     ob.waxwork.scale_mode = "OBJECT_SIZE"
     ob.waxwork.mode = mode
     if tolerance:
-        ob.waxwork.tolerance = tolerance
+        ob.waxwork.tolerance = ob.waxwork.viewport_tolerance = tolerance
     back = bpy.data.objects.new("Back", bpy.data.lights.new("Back", "POINT"))
     back.data.energy = 1500.0
     back.location = (0.0, 3.0, 0.8)
@@ -198,7 +198,9 @@ def main(argv):
     parser.add_argument("--stub-solver", action="store_true", help="part 2 with the stub solver too")
     parser.add_argument("--budgets", nargs="*", type=int, default=[0, 100000, 200000], help="part 3's viewport budgets")
     parser.add_argument("--drag-seconds", type=float, default=6.0, help="part 3's drag")
-    parser.add_argument("--tolerance", type=float, help="the objects' solver tolerance (default: the solver's)")
+    parser.add_argument(
+        "--tolerance", type=float, help="the objects' tolerance, viewport and render (default: the add-on's defaults)"
+    )
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     import addon
@@ -264,7 +266,7 @@ def main(argv):
         first = time.perf_counter() - t
         walls, stats = pose_updates(ob, arm, args.updates, RUNTIME)
         state = RUNTIME.find(ob.session_uid)
-        solver = "stub solver" if args.stub_solver else f"tolerance {ob.waxwork.tolerance:g}"
+        solver = "stub solver" if args.stub_solver else f"viewport tolerance {state.solver.tolerance:g}"
         print(
             f"rate mesh: {state.stats['triangles']} triangles, {solver}, mode {mode.lower()}: "
             f"first solve {first:.2f} s, "

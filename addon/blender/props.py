@@ -22,6 +22,12 @@ PRESET_ITEMS = [
     (name, name.capitalize(), f"Jensen et al. 2001, measured {name} (coefficients in 1/mm, eta {PRESET_ETA})")
     for name in sorted(PRESETS)
 ]
+# The viewport's default tolerance, looser than renders' as Blender's viewport
+# samples are fewer: the largest tolerance of the sweep whose errors on every
+# benchmark mesh, on the fly and incremental, stay within a third of the
+# solver's accuracy floors (1% RMS, 5% max; docs/benchmarks.md), for 15% fewer
+# links and faster re-shading while posing (docs/blender.md).
+VIEWPORT_TOLERANCE = 0.2
 MODES = {"RENDER": "render", "INCREMENTAL": "incremental", "ON_THE_FLY": "on-the-fly"}
 HIERARCHIES = {"AUTO": "auto", "CLUSTERS": "clusters", "SUBDIVISION": "subdivision"}
 
@@ -128,8 +134,22 @@ class WaxworkObjectSettings(bpy.types.PropertyGroup):
     )
     tolerance: FloatProperty(
         name="Tolerance",
-        description="Quality: smaller is slower and more accurate (objects of a few centimetres need about 0.02)",
+        description=(
+            "Quality of renders: smaller is slower and more accurate (objects of a few centimetres need about 0.02)"
+        ),
         default=DEFAULT_TOLERANCE,
+        min=1e-5,
+        max=0.5,
+        precision=4,
+        update=_request_update,
+    )
+    viewport_tolerance: FloatProperty(
+        name="Viewport Tolerance",
+        description=(
+            "Quality in the viewport (editing, posing, playback), as Blender's viewport samples: "
+            "larger is faster and less accurate"
+        ),
+        default=VIEWPORT_TOLERANCE,
         min=1e-5,
         max=0.5,
         precision=4,

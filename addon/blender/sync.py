@@ -6,7 +6,8 @@ panel and the previous colours stay.
 
 Steps, by what changed:
 
-- topology, scale, tolerance, mode or hierarchy: a new ``SubsurfaceSolver``;
+- topology, scale, tolerance (the viewport's or the render's), mode or
+  hierarchy: a new ``SubsurfaceSolver``;
 - positions or the object's stretch: ``update_geometry``;
 - material: ``set_material`` (incremental relinking is the solver's business);
 - positions, transform, lights, world, eta or shadow settings: a new
@@ -235,7 +236,8 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False, inputs_only=T
     if settings.scale_mode == "OBJECT_SIZE":
         extent = props.rest_extent(mesh_io.read_positions(ob.data), stretch)
     mm_per_unit = props.mm_per_unit(settings, scene, extent)
-    solver_key = (mm_per_unit, settings.tolerance, settings.mode, settings.hierarchy)
+    tolerance = settings.tolerance if shared.depsgraph.mode == "RENDER" else settings.viewport_tolerance
+    solver_key = (mm_per_unit, tolerance, settings.mode, settings.hierarchy)
     shadow_resolution = settings.shadow_resolution if settings.use_self_shadowing else 0
     environment = shared.environment if settings.use_world_light else None
     irradiance_key = (
@@ -279,7 +281,7 @@ def _update(scene, ob, ob_eval, state, shared, asynchronous=False, inputs_only=T
             groups = mesh_io.cage_groups(ob, mesh, shared.depsgraph.mode == "RENDER")
         build = dict(
             mm_per_unit=mm_per_unit,
-            tolerance=settings.tolerance,
+            tolerance=tolerance,
             mode=props.MODES[settings.mode],
             hierarchy=props.HIERARCHIES[settings.hierarchy],
             face_groups=groups,

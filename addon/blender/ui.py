@@ -80,7 +80,9 @@ class MATERIAL_PT_waxwork_solver(WaxworkPanel, bpy.types.Panel):
         layout.use_property_split = True
         settings = context.object.waxwork
         layout.active = settings.enabled
-        layout.prop(settings, "tolerance")
+        col = layout.column(align=True)
+        col.prop(settings, "viewport_tolerance", text="Viewport Tolerance")
+        col.prop(settings, "tolerance", text="Render Tolerance")
         layout.prop(settings, "mode")
         if settings.mode == "INCREMENTAL":
             layout.prop(settings, "viewport_budget")

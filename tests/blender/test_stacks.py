@@ -3,6 +3,7 @@ objects: the rendered (evaluated) mesh carries the colours solved on it."""
 
 import bpy
 import numpy as np
+import pytest
 
 from addon.blender import names
 from addon.blender.runtime import RUNTIME
@@ -134,3 +135,13 @@ def test_renders_solve_at_render_levels_and_give_the_viewport_its_colours_back(t
     render = RUNTIME.objects[(ob.session_uid, "RENDER")]
     assert render.B.shape[0] > viewport.B.shape[0]
     assert np.array_equal(scenes.radiance(ob)[:, :3], viewport.B)
+    # Each solves at its own tolerance; changing the viewport's rebuilds its solver only.
+    settings = ob.waxwork
+    assert settings.viewport_tolerance != settings.tolerance
+    assert viewport.solver.tolerance == pytest.approx(settings.viewport_tolerance)
+    assert render.solver.tolerance == pytest.approx(settings.tolerance)
+    solver = render.solver
+    settings.viewport_tolerance = 0.2
+    scenes.update()
+    assert viewport.solver.tolerance == pytest.approx(0.2)
+    assert render.solver is solver

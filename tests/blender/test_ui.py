@@ -71,7 +71,7 @@ def test_panels_draw_settings_operators_and_figures():
         drawn += _draw(panel)
     for op in (names.OT_MAKE_TRANSLUCENT, names.OT_UPDATE, names.OT_REMOVE):
         assert ("operator", op) in drawn
-    for prop in ("preset", "sigma_s_prime", "sigma_a", "eta", "scale_mode", "tolerance", "mode", "hierarchy"):
+    for prop in "preset sigma_s_prime sigma_a eta scale_mode tolerance viewport_tolerance mode hierarchy".split():
         assert ("prop", prop) in drawn
     labels = [text for kind, text in drawn if kind == "label"]
     assert "Triangles: 80" in labels
