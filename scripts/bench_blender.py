@@ -7,7 +7,8 @@ depsgraph (``view_layer.update()`` after each pose change, as the UI does):
    on the solver's;
 2. updates per second posing an armature on a 30K-triangle Suzanne, per
    evaluation mode, with the real solver (unless ``--stub-solver``), each
-   update solved in full before the next;
+   update solved in full before the next; and the last pose's error
+   against brute force (``accuracy``);
 3. an interactive drag (``drag``): the ears bent continuously for some
    seconds, solves in the background, incremental mode with a viewport
    budget: colours written per second, the time from a pose to its colours,
@@ -132,6 +133,32 @@ def converged(job, s, E):
     return reference.vertex_radiosity(E)
 
 
+def accuracy(state, tolerance=None, receivers=300):
+    """Per-face B of ``state``'s last pose on the fly against
+    ``brute_force_radiosity`` on random receivers, in the scene's light
+    (the back light and the shadows it casts) and in a uniform one, at the
+    viewport's and the render's default tolerances (or ``tolerance``):
+    RMS and max relative error over the receivers brighter than 5% of the
+    brightest, and the largest error relative to the brightest."""
+    from addon.blender.props import VIEWPORT_TOLERANCE
+    from addon.solver import DEFAULT_TOLERANCE, SubsurfaceSolver, brute_force_radiosity
+
+    s = state.solver
+    faces = np.random.default_rng(0).choice(len(s.faces), receivers, replace=False)
+    for light, E in (("scene", state.E), ("uniform", np.ones_like(state.E))):
+        R = brute_force_radiosity(s.vertices, s.faces, E, s.material, s.mm_per_unit, receivers=faces)
+        bright = R.max(axis=1) > 0.05 * R.max()
+        for tol in (tolerance,) if tolerance else (VIEWPORT_TOLERANCE, DEFAULT_TOLERANCE):
+            B = SubsurfaceSolver(s.vertices, s.faces, s.material, s.mm_per_unit, tol, mode="on-the-fly")
+            B = B.face_radiosity(E)[faces]
+            rel = np.abs(B - R)[bright] / R[bright]
+            print(
+                f"  accuracy, {light} light, tolerance {tol:g}: {bright.sum()} of {receivers} receivers above 5% "
+                f"of the brightest: RMS {np.sqrt(np.mean(rel**2)):.1e}, max {rel.max():.1e}; "
+                f"largest error of all relative to the brightest {np.abs(B - R).max() / R.max():.1e}"
+            )
+
+
 def error(B, reference):
     """RMS and max of |B - reference| per vertex and channel, relative to
     the reference or, where darker, to 1% of its brightest vertex."""
@@ -198,6 +225,9 @@ def main(argv):
     parser.add_argument("--stub-solver", action="store_true", help="part 2 with the stub solver too")
     parser.add_argument("--budgets", nargs="*", type=int, default=[0, 100000, 200000], help="part 3's viewport budgets")
     parser.add_argument("--drag-seconds", type=float, default=6.0, help="part 3's drag")
+    parser.add_argument(
+        "--no-accuracy", dest="accuracy", action="store_false", help="skip part 2's errors against brute force"
+    )
     parser.add_argument(
         "--tolerance", type=float, help="the objects' tolerance, viewport and render (default: the add-on's defaults)"
     )
@@ -275,6 +305,8 @@ def main(argv):
         )
         if state.message:
             print(f"  message: {state.message}")
+        if args.accuracy and not args.stub_solver and mode == args.modes[-1]:
+            accuracy(state, args.tolerance)
 
     # 3. Interactive: background solves, incremental mode, viewport budgets.
     sync.SubsurfaceSolver = real_solver

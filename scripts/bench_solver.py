@@ -114,7 +114,7 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
         s.face_radiosity(E)
         t = time.perf_counter()
         s.update_geometry(w3)
-        s.face_radiosity(E)
+        out["B_incremental"] = s.face_radiosity(E)
         out["incremental"] = time.perf_counter() - t
         out["incremental_recomputed"] = s.stats["recomputed"] / max(s.stats["links"], 1)
         # A pose: one end bends further each frame; the second frame is timed.
@@ -176,7 +176,7 @@ def main():
         " links MB | peak MB | RMS err | max err | brute force s | speed-up |"
     )
     out("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    rows = []
+    rows, chosen = [], {}
     for name, v, f in cases:
         E = lighting(v, f)
         big = len(f) > 140_000
@@ -184,6 +184,7 @@ def main():
         res = timed_modes(v, f, E, modes=modes)
         receivers = np.arange(len(f)) if len(f) <= 8200 else np.sort(rng.choice(len(f), 300, replace=False))
         R, bf_full = reference(name, v, f, E, receivers)
+        chosen[name] = receivers
         rms, mx = errors(res["B"][receivers], R)
         st = res["stats"]
         rows.append(
@@ -266,6 +267,33 @@ def main():
         rms, mx = errors(B, R)
         sweep.append((tol, seconds, rms, mx))
         out(f"| {tol} | {s.stats['links_per_face']:.0f} | {seconds * 1e3:.0f} | {rms:.1e} | {mx:.1e} |")
+    out()
+
+    # 2b. The tolerance on every mesh up to 32K, every mode, errors on the fly and incremental.
+    out("## Tolerance by mesh (every mode; errors on the fly and incremental)")
+    out()
+    out("As Table 3 at three tolerances (0.1 is the default, 0.2 the Blender viewport's: Viewport Tolerance).")
+    out("Incremental errors: B after the wobble's third frame against brute force at that frame's geometry.")
+    out()
+    out(
+        "| mesh | tolerance | links / tri | on-the-fly ms | incremental ms | incremental, pose ms | render ms |"
+        " RMS / max err, on the fly | RMS / max err, incremental |"
+    )
+    out("|---|---|---|---|---|---|---|---|---|")
+    for name, v, f in cases:
+        if len(f) > 40_000:
+            continue
+        E, receivers = lighting(v, f), chosen[name]
+        R, _ = reference(name, v, f, E, receivers)
+        R_w, _ = reference(f"{name}-wobble", wobble(v, 0.6), f, E, receivers)
+        for tol in (0.1, 0.2, 0.3):
+            res = timed_modes(v, f, E, tolerance=tol)
+            otf, inc = errors(res["B"][receivers], R), errors(res["B_incremental"][receivers], R_w)
+            out(
+                f"| {name} | {tol} | {res['stats']['links_per_face']:.0f} | {res['on-the-fly'] * 1e3:.0f} | "
+                f"{res['incremental'] * 1e3:.0f} | {res['pose'] * 1e3:.0f} | {res['render'] * 1e3:.0f} | "
+                f"{otf[0]:.1e} / {otf[1]:.1e} | {inc[0]:.1e} / {inc[1]:.1e} |"
+            )
     out()
 
     # 3. Form factor against point sampling in the near field, by object scale (Table 5).
