@@ -169,6 +169,7 @@ class SubsurfaceSolver:
         self._deferred = 0  # stale links an update budget left for later solves
         self._linked = 0  # links made by the last link from scratch (``_link``)
         self._linked_vertices = None  # and the vertices it was made for
+        self._returned = False  # update_geometry went back to them
         self._scores = None  # their staleness, by part (``_relink_scored``)
         self._body_wait = 0  # moves left before rigid bodies are looked for again
         self._link_stats = {}
@@ -193,6 +194,10 @@ class SubsurfaceSolver:
         vertices, _ = check_mesh(vertices, self.faces)
         if vertices.shape != self.vertices.shape:
             raise ValueError(f"vertices must keep shape {self.vertices.shape}, got {vertices.shape}")
+        # Moved back to where the links were made since the last solve (not
+        # merely still there).
+        back = self._linked_vertices is not None and np.array_equal(vertices, self._linked_vertices)
+        self._returned = back and (self._returned or not np.array_equal(vertices, self.vertices))
         self.vertices = vertices
         t = time.perf_counter()
         self._geometry()
@@ -280,7 +285,7 @@ class SubsurfaceSolver:
         from scratch; the history of geometries starts again with the current
         one."""
         self._history = lk.History(self.geom, self._corners(), _HISTORY_ROWS)
-        self._deferred, self._scores = 0, None
+        self._deferred, self._scores, self._returned = 0, None, False
         links, tested, t_refine = self._refine()
         seconds = self._coefficients(links)
         self._link_stats = self._stats([links], tested, t_refine, seconds, links.count, links.count)
@@ -314,6 +319,11 @@ class SubsurfaceSolver:
         if self.update_budget is None:
             if sum(p.count for p in parts) > _REGROWTH * self._linked:
                 return self._link()
+            if self._returned:
+                # Back at the geometry the links were made for (an undo, an
+                # animation's first frame again): those links, not the ones
+                # refined since, so that B is what it was.
+                return self._link()
             # A 64th of the links first, in runs of 64 (every 64th link is
             # a cache miss each: 16-21 against 7-8 ms on a Suzanne pose): a
             # whole-mesh deformation re-tests every link, without scoring
@@ -329,11 +339,6 @@ class SubsurfaceSolver:
                 for p, i in zip(parts, sample, strict=True)
             )
             if hits > 0.6 * sum(i.size for i in sample):
-                if np.array_equal(self.vertices, self._linked_vertices):
-                    # Back at the geometry the links were made for (an undo,
-                    # an animation's first frame again): those links, not
-                    # the ones refined since, so that B is what it was.
-                    return self._link()
                 return self._relink_scored(parts, [np.where(p.dead, 0.0, 2.0 * limit) for p in parts], E_node)
         bodies, rows = self._bodies(parts) if self._moved else (None, 0)
         decided = []

@@ -382,20 +382,29 @@ def test_links_to_clusters_inside_a_rigid_part_turn_with_it(monkeypatch):
 
 
 def test_incremental_sees_a_part_that_moves_away_and_back():
-    """A part bends, then returns to rest: links recomputed while it was bent
-    are judged against the geometry they were computed at, so at rest the
-    answer is that of the first solve again."""
+    """A part bends, then returns to within a nanometre of rest: links
+    recomputed while it was bent are judged against the geometry they were
+    computed at, so near rest the answer is that of the first solve again.
+    Exactly at rest, the links are made again from scratch (an undo):
+    exactly the first solve's answer."""
     v, f = grid(16, size=60.0)
     m = Material.preset("marble")
     E = np.ones((len(f), 3))
     s = SubsurfaceSolver(v, f, m, mode="incremental")
     B0 = s.face_radiosity(E)
-    for height in (2.0, 0.0):
+    for height in (2.0, 1e-6):
         w = _bump(v, height)
         s.update_geometry(w)
         B = s.face_radiosity(E)
+        assert s.stats["new_links"] < s.stats["links"]
     # Judged against a geometry per node instead of per link, 1.2e-4 was left.
     np.testing.assert_allclose(B, B0, rtol=5e-5)
+    assert not np.array_equal(B, B0)
+    for w in (_bump(v, 2.0), v.copy()):
+        s.update_geometry(w)
+        B = s.face_radiosity(E)
+    assert s.stats["new_links"] == s.stats["links"]
+    assert np.array_equal(B, B0)
 
 
 def test_incremental_history_stays_bounded(monkeypatch):
