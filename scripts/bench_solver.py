@@ -96,9 +96,12 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
     w, w2, w3 = wobble(v, 0.0), wobble(v, 0.3), wobble(v, 0.6)
     if "on-the-fly" in modes:
         s = SubsurfaceSolver(v, f, material, mode="on-the-fly", **kw)
-        t = time.perf_counter()
-        B = s.face_radiosity(E)
-        out["on-the-fly"] = time.perf_counter() - t
+        times = []
+        for _ in range(3):
+            t = time.perf_counter()
+            B = s.face_radiosity(E)
+            times.append(time.perf_counter() - t)
+        out["on-the-fly"] = float(np.median(times))
         out["B"], out["stats"] = B, dict(s.stats)
         # Memory in a second solve: tracing slows numpy's allocations.
         tracemalloc.start()
@@ -106,25 +109,33 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
         out["peak_MB"] = tracemalloc.get_traced_memory()[1] / 1e6
         tracemalloc.stop()
     if "incremental" in modes:
-        # The wobble's second frame is timed, as the pose's (the first after
-        # a link from scratch read 40-90 ms more at 32K: docs/design.md, Modes).
+        # The wobble's frames from the second on are timed, as the pose's
+        # (the first after a link from scratch read 40-90 ms more at 32K:
+        # docs/design.md, Modes): the median of three, since one frame's
+        # time moved by up to 30% between runs.
         s = SubsurfaceSolver(w, f, material, mode="incremental", **kw)
         s.face_radiosity(E)
         s.update_geometry(w2)
         s.face_radiosity(E)
-        t = time.perf_counter()
-        s.update_geometry(w3)
-        out["B_incremental"] = s.face_radiosity(E)
-        out["incremental"] = time.perf_counter() - t
+        times = []
+        for frame in (w3, wobble(v, 0.9), wobble(v, 1.2)):
+            t = time.perf_counter()
+            s.update_geometry(frame)
+            B = s.face_radiosity(E)
+            times.append(time.perf_counter() - t)
+            out.setdefault("B_incremental", B)  # the third frame's, at w3
+        out["incremental"] = float(np.median(times))
         out["incremental_recomputed"] = s.stats["recomputed"] / max(s.stats["links"], 1)
-        # A pose: one end bends further each frame; the second frame is timed.
+        # A pose: one end bends further each frame; the median of frames 2-4.
         s = SubsurfaceSolver(v, f, material, mode="incremental", **kw)
         s.face_radiosity(E)
-        for step in (1.0, 1.2):
+        times = []
+        for step in (1.0, 1.2, 1.4, 1.6):
             s.update_geometry(bend(v, step))
             t = time.perf_counter()
             s.face_radiosity(E)
-        out["pose"] = time.perf_counter() - t
+            times.append(time.perf_counter() - t)
+        out["pose"] = float(np.median(times[1:]))
         out["pose_recomputed"] = s.stats["recomputed"] / max(s.stats["links"], 1)
     if "render" in modes:
         s = SubsurfaceSolver(v, f, material, mode="render", **kw)
@@ -164,9 +175,11 @@ def main():
     out("## Hierarchical solver: marble, objects 10 cm across, default tolerance")
     out()
     out("Light: a sun plus 10% sky, per face. Errors of per-face B against `brute_force_radiosity` (all faces up")
-    out("to 8K triangles, else 300 random receivers). Incremental: the second frame of a whole-mesh wobble (every")
-    out("vertex moves up to 0.5 mm); incremental, pose: the second frame of a bend of the mesh's last 15% along its")
-    out("longest axis (0.6 mm more at the tip); render: a new irradiance. Memory: the link set, and the peak")
+    out("to 8K triangles, else 300 random receivers). Incremental: frames 2-4 of a whole-mesh wobble (every")
+    out("vertex moves up to 0.5 mm), the median; incremental, pose: frames 2-4 of a bend of the mesh's last 15% along")
+    out("its longest axis (0.6 mm more at the tip each), the median; render: a new irradiance, the best of three;")
+    out("on the fly: the median of three solves.")
+    out("Memory: the link set, and the peak")
     out(f"traced by tracemalloc during an on-the-fly solve. Kernels: {kernels}, timed after a warm-up solve")
     out("(`warm_up`: compilation is not timed).")
     out()

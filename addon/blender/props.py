@@ -23,10 +23,12 @@ PRESET_ITEMS = [
     for name in sorted(PRESETS)
 ]
 # The viewport's default tolerance, looser than renders' as Blender's viewport
-# samples are fewer: the largest tolerance of the sweep whose errors on every
-# benchmark mesh, on the fly and incremental, stay within a third of the
-# solver's accuracy floors (1% RMS, 5% max; docs/benchmarks.md), for 15% fewer
-# links and faster re-shading while posing (docs/blender.md).
+# samples are fewer. At 0.2 the errors on every benchmark mesh, on the fly and
+# incremental, stay within a quarter of the solver's accuracy floors (RMS at
+# most 2.5e-3, max 1.2e-2; docs/benchmarks.md, Tolerance by mesh; 0.3 comes
+# near a third), for 15% fewer links and faster re-shading while posing
+# (docs/blender.md). A shadowing back light makes them several times larger
+# (docs/limitations.md, Accuracy under uneven light).
 VIEWPORT_TOLERANCE = 0.2
 MODES = {"RENDER": "render", "INCREMENTAL": "incremental", "ON_THE_FLY": "on-the-fly"}
 HIERARCHIES = {"AUTO": "auto", "CLUSTERS": "clusters", "SUBDIVISION": "subdivision"}
