@@ -140,8 +140,8 @@ def test_renders_solve_at_render_levels_and_give_the_viewport_its_colours_back(t
     assert settings.viewport_tolerance != settings.tolerance
     assert viewport.solver.tolerance == pytest.approx(settings.viewport_tolerance)
     assert render.solver.tolerance == pytest.approx(settings.tolerance)
-    solver = render.solver
-    settings.viewport_tolerance = 0.2
+    before = viewport.solver, render.solver
+    settings.viewport_tolerance = 0.3
     scenes.update()
-    assert viewport.solver.tolerance == pytest.approx(0.2)
-    assert render.solver is solver
+    assert viewport.solver is not before[0] and viewport.solver.tolerance == pytest.approx(0.3)
+    assert render.solver is before[1]
