@@ -63,9 +63,10 @@ def bend(v, t, part=0.15, amplitude=3.0):
     return out
 
 
-def reference(name, v, f, E, receivers, material=MARBLE):
+def reference(name, v, f, E, receivers, material=MARBLE, timed=True):
     """Brute-force B at ``receivers`` (cached in .cache/), and the seconds a
-    brute-force solve of every face takes, timed on 40 receivers in this run."""
+    brute-force solve of every face takes, timed on 40 receivers in this run
+    (None unless ``timed``)."""
     CACHE.mkdir(exist_ok=True)
     which = zlib.crc32(np.asarray(receivers, dtype=np.int64).tobytes())
     path = CACHE / f"bf_{name}_{len(f)}_{len(receivers)}_{which:08x}.npy"
@@ -74,6 +75,8 @@ def reference(name, v, f, E, receivers, material=MARBLE):
     else:
         B = brute_force_radiosity(v, f, E, material, receivers=receivers)
         np.save(path, B)
+    if not timed:
+        return B, None
     some = receivers[:: max(1, len(receivers) // 40)][:40]
     # Once untimed, on the same receivers: with the answers cached, the first call would time numba
     # compiling (one receiver was not enough after a kernel changed: woody read 488 s instead of 10-15).
@@ -197,7 +200,7 @@ def main():
         res = timed_modes(v, f, E, modes=modes)
         receivers = np.arange(len(f)) if len(f) <= 8200 else np.sort(rng.choice(len(f), 300, replace=False))
         R, bf_full = reference(name, v, f, E, receivers)
-        chosen[name] = receivers
+        chosen[name] = receivers, R
         rms, mx = errors(res["B"][receivers], R)
         st = res["stats"]
         rows.append(
@@ -266,7 +269,7 @@ def main():
     # 2. Time against error: a tolerance sweep on the 8K sphere (full brute force).
     v, f = sphere(5, 50.0)
     E = lighting(v, f)
-    R, _ = reference("sphere-8192", v, f, E, np.arange(len(f)))
+    R, _ = reference("sphere-8192", v, f, E, np.arange(len(f)), timed=False)
     out("## Time against error (8,192-triangle sphere, on-the-fly)")
     out()
     out("| tolerance | links / tri | on-the-fly ms | RMS err | max err |")
@@ -296,9 +299,8 @@ def main():
     for name, v, f in cases:
         if len(f) > 40_000:
             continue
-        E, receivers = lighting(v, f), chosen[name]
-        R, _ = reference(name, v, f, E, receivers)
-        R_w, _ = reference(f"{name}-wobble", wobble(v, 0.6), f, E, receivers)
+        E, (receivers, R) = lighting(v, f), chosen[name]
+        R_w, _ = reference(f"{name}-wobble", wobble(v, 0.6), f, E, receivers, timed=False)
         for tol in (0.1, 0.2, 0.3):
             res = timed_modes(v, f, E, tolerance=tol)
             otf, inc = errors(res["B"][receivers], R), errors(res["B_incremental"][receivers], R_w)
@@ -325,7 +327,7 @@ def main():
         for size in (50.0, 100.0, 200.0, 400.0, 800.0):
             v = scaled(v0, size)
             E = lighting(v, f)
-            R, _ = reference(f"spot{size:g}", v, f, E, sub)
+            R, _ = reference(f"spot{size:g}", v, f, E, sub, timed=False)
             res = []
             for point in (False, True):
                 s = SubsurfaceSolver(v, f, MARBLE, mode="on-the-fly")

@@ -960,12 +960,12 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     (most) then run side by side: the 7 points' squared distances, made
     once per pair for all its poles (``_seven_points`` takes the roots
     and the kernel); the series lanes (``_series_block``), gathered first
-    unless they are most of the block's (the series costs per lane: a
-    block of 7-point poles paid for all its lanes, and pairs of the 7-point
-    rule cost 1.8x the series' pairs, 0.7 against 0.4 us). The others take
-    the quadrature, or a point sample for a degenerate triangle; a series
-    that fails takes the quadrature. 64 pairs a block: 3-10% faster than
-    32 (the same values)."""
+    unless they are most of the block's (the series costs per lane: run
+    over every lane, a block of 7-point poles paid for all of them, and
+    pairs of the 7-point rule cost 1.8x the series' pairs, 0.7 against
+    0.4 us). The others take the quadrature, or a point sample for a
+    degenerate triangle; a series that fails takes the quadrature. 64
+    pairs a block: 5-13% faster than 32 (the same values)."""
     P = _PAIRS
     lanes = 6 * P
     V = np.empty((3, 3))

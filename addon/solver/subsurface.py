@@ -226,7 +226,8 @@ class SubsurfaceSolver:
             # links only) is computed whole, in place, its dead links zeroed
             # again after; the others' indices are found (a whole-mesh
             # deformation's took 9 ms a solve at 32K).
-            whole = redo is None or np.count_nonzero(redo[lo:hi]) == hi - lo - np.count_nonzero(links.dead[lo:hi])
+            n_dead = 0 if redo is None else np.count_nonzero(links.dead[lo:hi])
+            whole = redo is None or np.count_nonzero(redo[lo:hi]) == hi - lo - n_dead
             idx = slice(lo, hi) if whole else lo + np.flatnonzero(redo[lo:hi])
             r, e = links.recv[idx], links.emit[idx]
             if r.size == 0:
@@ -253,7 +254,7 @@ class SubsurfaceSolver:
                     compiled.scatter_columns(store, at, out)
                 else:
                     store[:, :, at] = out
-            elif redo is not None and links.dead[lo:hi].any():
+            elif n_dead:
                 links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
             seconds[run == 4] += time.perf_counter() - t
         return seconds
