@@ -471,11 +471,65 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
 
 
 @_jit
-def gather(recv, emit, rows, E_channels, out, starts):
+def gather_seen(recv, emit, rows, moments, pole, out):
+    """``gather`` for leaf receivers (``rows`` (1, 3, k)), with the
+    irradiance each receiver sees of its emitter
+    (``evaluate.seen_irradiance``) from ``moments`` (n, 16): per node its
+    mean irradiance, a zero, its centroid and its first moment
+    (channel-major; a leaf's is zero), and ``pole`` (2, 3): ``sigma_tr`` and
+    ``z_r^2`` per channel. Links in a row with one receiver sum in
+    registers.
+
+    Blocks of links: each link's emitter row is read once (one cache line;
+    the mean alone, as ``E_channels``, takes three), then the correction's
+    square roots and quotients are plain arithmetic over the block, which
+    vectorises. For the 2.4M links to leaf receivers of the 32K sphere, on
+    one thread: 19-20 ms, against 27-39 ms with the same arithmetic link by
+    link in scalar code, and 9-11 ms for the plain gather (noisy runs)."""
+    k = recv.shape[0]
+    buf = np.empty((7, _BLOCK), np.float32)
+    W, E0, E1, E2, P0, P1, P2 = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5], buf[6]
+    sg0, sg1, sg2 = pole[0, 0], pole[0, 1], pole[0, 2]
+    z0, z1, z2 = pole[1, 0], pole[1, 1], pole[1, 2]
+    q0, q1, q2 = sg0 * sg0, sg1 * sg1, sg2 * sg2
+    s0 = s1 = s2 = 0.0
+    cur = recv[0] if k else 0
+    for lo in range(0, k, _BLOCK):
+        m = min(_BLOCK, k - lo)
+        for j in range(m):
+            e, a = emit[lo + j], recv[lo + j]
+            w0, w1, w2 = moments[e, 4] - moments[a, 4], moments[e, 5] - moments[a, 5], moments[e, 6] - moments[a, 6]
+            W[j] = w0 * w0 + w1 * w1 + w2 * w2
+            E0[j], E1[j], E2[j] = moments[e, 0], moments[e, 1], moments[e, 2]
+            P0[j] = w0 * moments[e, 7] + w1 * moments[e, 8] + w2 * moments[e, 9]
+            P1[j] = w0 * moments[e, 10] + w1 * moments[e, 11] + w2 * moments[e, 12]
+            P2[j] = w0 * moments[e, 13] + w1 * moments[e, 14] + w2 * moments[e, 15]
+        for j in range(m):
+            s0_2, s1_2, s2_2 = W[j] + z0, W[j] + z1, W[j] + z2
+            E0[j] = max(E0[j] - (q0 / (_ONE + sg0 * math.sqrt(s0_2)) + _THREE / s0_2) * P0[j], _ZERO)
+            E1[j] = max(E1[j] - (q1 / (_ONE + sg1 * math.sqrt(s1_2)) + _THREE / s1_2) * P1[j], _ZERO)
+            E2[j] = max(E2[j] - (q2 / (_ONE + sg2 * math.sqrt(s2_2)) + _THREE / s2_2) * P2[j], _ZERO)
+        for j in range(m):
+            i, a = lo + j, recv[lo + j]
+            if a != cur:
+                out[cur, 0, 0], out[cur, 0, 1], out[cur, 0, 2] = out[cur, 0, 0] + s0, out[cur, 0, 1] + s1, \
+                    out[cur, 0, 2] + s2
+                s0 = s1 = s2 = 0.0
+                cur = a
+            s0, s1, s2 = s0 + rows[0, 0, i] * E0[j], s1 + rows[0, 1, i] * E1[j], s2 + rows[0, 2, i] * E2[j]
+    if k:
+        out[cur, 0, 0], out[cur, 0, 1], out[cur, 0, 2] = out[cur, 0, 0] + s0, out[cur, 0, 1] + s1, out[cur, 0, 2] + s2
+
+
+@_jit
+def gather(recv, emit, rows, E_channels, moments, out, starts):
     """``evaluate.gather`` for one coefficient (leaf receivers) or seven
     (cluster receivers): adds to ``out`` (n, c, 3) the sum over links of
     ``rows[:, :, link] * E_channels[:, emit]``; runs of one receiver (from
     ``starts``, or of length one if ``starts`` is empty) sum in registers.
+    Unless ``moments`` (as ``gather_seen``'s) is empty, the irradiance is
+    the one each cluster receiver sees of its emitter, through the link's
+    position gradient (minus the one in the emitter's position).
 
     One pass over the run into named sums, 3 or 21: runs average 22 links
     at 32K, too short for a pass per sum, and sums in an array stay in
@@ -485,6 +539,7 @@ def gather(recv, emit, rows, E_channels, out, starts):
     k, c = recv.shape[0], rows.shape[0]
     g = starts.shape[0]
     runs = g if g else k
+    use = moments.shape[0] > 0
     for run in range(runs):
         lo = starts[run] if g else run
         hi = (starts[run + 1] if run + 1 < g else k) if g else run + 1
@@ -501,8 +556,21 @@ def gather(recv, emit, rows, E_channels, out, starts):
         s40 = s41 = s42 = s50 = s51 = s52 = s60 = s61 = s62 = 0.0
         for i in range(lo, hi):
             e = emit[i]
-            e0, e1, e2 = E_channels[0, e], E_channels[1, e], E_channels[2, e]
-            s00, s01, s02 = s00 + rows[0, 0, i] * e0, s01 + rows[0, 1, i] * e1, s02 + rows[0, 2, i] * e2
+            if use:
+                # The emitter's row holds its mean too (one cache line, not four).
+                e0, e1, e2 = moments[e, 0], moments[e, 1], moments[e, 2]
+            else:
+                e0, e1, e2 = E_channels[0, e], E_channels[1, e], E_channels[2, e]
+            v0, v1, v2 = rows[0, 0, i] * e0, rows[0, 1, i] * e1, rows[0, 2, i] * e2
+            if use:
+                # Clamped at zero where the moment moves it (a leaf's is zero).
+                v0 = max(v0 - (rows[1, 0, i] * moments[e, 7] + rows[2, 0, i] * moments[e, 8]
+                               + rows[3, 0, i] * moments[e, 9]), min(v0, _ZERO))  # fmt: skip
+                v1 = max(v1 - (rows[1, 1, i] * moments[e, 10] + rows[2, 1, i] * moments[e, 11]
+                               + rows[3, 1, i] * moments[e, 12]), min(v1, _ZERO))  # fmt: skip
+                v2 = max(v2 - (rows[1, 2, i] * moments[e, 13] + rows[2, 2, i] * moments[e, 14]
+                               + rows[3, 2, i] * moments[e, 15]), min(v2, _ZERO))  # fmt: skip
+            s00, s01, s02 = s00 + v0, s01 + v1, s02 + v2
             s10, s11, s12 = s10 + rows[1, 0, i] * e0, s11 + rows[1, 1, i] * e1, s12 + rows[1, 2, i] * e2
             s20, s21, s22 = s20 + rows[2, 0, i] * e0, s21 + rows[2, 1, i] * e1, s22 + rows[2, 2, i] * e2
             s30, s31, s32 = s30 + rows[3, 0, i] * e0, s31 + rows[3, 1, i] * e1, s32 + rows[3, 2, i] * e2
@@ -535,6 +603,34 @@ def pull_up(order, area, leaf_lo, leaf_hi, E, out):
         lo, hi, a = leaf_lo[node], leaf_hi[node], area[node]
         for ch in range(3):
             out[node, ch] = (cum[hi, ch] - cum[lo, ch]) / a if a > 0.0 else 0.0
+
+
+@_jit
+def emitter_table(order, area, x, centroid, leaf_lo, leaf_hi, n_leaves, E, E_node, inv_peak, out):
+    """``evaluate.emitter_table`` into ``out`` (n, 16) float32: the first
+    moments through the same prefix sums as ``evaluate.irradiance_moments``,
+    in the same order, and the table's other columns, in one pass."""
+    L = order.shape[0]
+    cum = np.empty((L + 1, 3, 4))
+    cum[0] = 0.0
+    for i in range(L):
+        a, f = area[i], order[i]
+        for ch in range(3):
+            ea = E[f, ch] * a
+            cum[i + 1, ch, 0] = cum[i, ch, 0] + ea
+            for j in range(3):
+                cum[i + 1, ch, j + 1] = cum[i, ch, j + 1] + ea * x[i, j]
+    for node in range(out.shape[0]):
+        lo, hi, a = leaf_lo[node], leaf_hi[node], area[node]
+        out[node, 3] = 0.0
+        for j in range(3):
+            out[node, j] = E_node[node, j] * inv_peak
+            out[node, 4 + j] = centroid[node, j]
+        for ch in range(3):
+            total = cum[hi, ch, 0] - cum[lo, ch, 0]
+            for j in range(3):
+                mu = (cum[hi, ch, j + 1] - cum[lo, ch, j + 1]) - total * x[node, j]
+                out[node, 7 + 3 * ch + j] = mu / a * inv_peak if a > 0.0 and node >= n_leaves else 0.0
 
 
 @_jit

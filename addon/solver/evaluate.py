@@ -11,6 +11,8 @@ from . import compiled
 
 # Links per chunk of the sorted gather, divided by the coefficients per link.
 _CHUNK = 1 << 16
+# ``gather``'s moments when its emitters are leaves.
+_NO_MOMENTS, _NO_POLE = np.zeros((0, 16), np.float32), np.zeros((2, 3), np.float32)
 
 
 def pull_up(tree, geom, E):
@@ -27,9 +29,82 @@ def pull_up(tree, geom, E):
     return np.divide(total, geom.area[:, None], out=np.zeros_like(total), where=geom.area[:, None] > 0)
 
 
-def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
+def irradiance_moments(tree, geom, E):
+    """First moment of the irradiance over every node (n, 3, 3: channel,
+    axis): ``sum_k A_k E_k (x_k - x_n) / A_n`` over its leaves k, about its
+    centroid ``x_n``; zero at leaves and under an even irradiance. From the
+    per-triangle irradiance E (L, 3), through prefix sums over the tree
+    order, about the root's centroid (which keeps the sums' magnitudes
+    small)."""
+    L = tree.n_leaves
+    x = geom.centroid - geom.centroid[tree.root]
+    a = geom.area[:L]
+    Ea = E[tree.order] * a[:, None]
+    cum = np.concatenate([np.zeros((1, 3, 4)), np.cumsum(Ea[:, :, None] * np.c_[np.ones(L), x[:L]][:, None], axis=0)])
+    total = cum[tree.leaf_hi] - cum[tree.leaf_lo]
+    mu = total[:, :, 1:] - total[:, :, :1] * x[:, None, :]
+    mu = np.divide(mu, geom.area[:, None, None], out=np.zeros_like(mu), where=geom.area[:, None, None] > 0)
+    mu[:L] = 0.0
+    return mu
+
+
+def emitter_table(tree, geom, E, E_node, peak):
+    """What ``gather`` reads of each node (n, 16) in single precision: its
+    mean irradiance ``E_node`` (n, 3) and its first moment
+    (``irradiance_moments`` of E (L, 3), channel-major), both over
+    ``peak``, around a zero and its centroid. One row a node (64 bytes, a
+    cache line)."""
+    out = np.empty((len(geom.area), 16), np.float32)
+    if compiled.ENABLED:
+        x = geom.centroid - geom.centroid[tree.root]
+        E = np.ascontiguousarray(E, np.float64)
+        args = (tree.order, geom.area, x, geom.centroid, tree.leaf_lo, tree.leaf_hi, tree.n_leaves, E, E_node)
+        compiled.emitter_table(*args, 1.0 / peak, out)
+        return out
+    out[:, :3], out[:, 3], out[:, 4:7] = E_node / peak, 0.0, geom.centroid
+    out[:, 7:] = irradiance_moments(tree, geom, E).reshape(-1, 9) / peak
+    return out
+
+
+def seen_irradiance(E_emit, x_recv, emit, moments, pole):
+    """The irradiance (3, k) of each leaf receiver's emitter as the receiver
+    sees it, in place of ``E_emit`` (3, k), its mean: a cluster emitter's
+    first moment ``mu`` (``irradiance_moments``; a leaf's is zero) adds
+    ``grad F . mu / F``, with ``F`` the real pole's term of the dipole at
+    the centroids' distance d (``s^2 = d^2 + z_r^2``), whose relative
+    gradient is ``-(sigma_tr^2 / (1 + sigma_tr s) + 3 / s^2) w`` along the
+    offset w to the emitter. An emitter lit on the receiver's side counts
+    for more than its mean, one lit on the far side for less (the mean alone
+    errs by a first-order term where the light is uneven, docs/design.md).
+    Never negative, and bounded where the centroids meet.
+
+    x_recv (k, 3) receivers' centroids; ``moments`` as ``gather``'s; pole
+    (2, 3): ``sigma_tr`` and ``z_r^2`` per channel."""
+    m = moments[emit]
+    w = m[:, 4:7] - x_recv
+    s2 = np.einsum("kj,kj->k", w, w)[None] + pole[1][:, None]
+    dots = np.einsum("kcj,kj->ck", m[:, 7:].reshape(-1, 3, 3), w)
+    factor = (pole[0] ** 2)[:, None] / (1.0 + pole[0][:, None] * np.sqrt(s2)) + 3.0 / s2
+    return np.maximum(E_emit - factor * dots, 0.0)
+
+
+def _moment_rows(products, rows, emit, moments):
+    """For cluster receivers (``rows`` (7, 3, k)), ``seen_irradiance`` in
+    the value ``products[0]`` (3, k) through the links' own position
+    gradient (minus the gradient in the emitter's position): exact for both
+    poles; clamped at zero where the moment moves it."""
+    change = np.einsum("jck,kcj->ck", rows[1:4], moments[emit, 7:].reshape(-1, 3, 3))
+    products[0] = np.maximum(products[0] - change, np.minimum(products[0], 0.0))
+
+
+def gather(recv, emit, rows, E_channels, out, starts=None, spare=None, emitters=None):
     """Add to ``out`` (n, c, 3) the sum over links of ``coefficient *
-    E[emit]`` at each receiver node.
+    E[emit]`` at each receiver node. With ``emitters``, the irradiance each
+    receiver sees of its emitter instead (``seen_irradiance`` for leaf
+    receivers, ``_moment_rows`` for clusters): moments (n, 16), per node
+    its mean irradiance, a zero, its centroid and its first moment
+    (``irradiance_moments``, channel-major); pole (2, 3), ``sigma_tr`` and
+    ``z_r^2`` per channel.
 
     recv, emit (k,); rows (c, 3, k): coefficient c, channel, link, each row
     contiguous (numpy is several times slower on a (k, c, 3) layout, whose
@@ -45,7 +120,16 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
     """
     if recv.size == 0:
         return out
+    moments, pole = emitters if emitters is not None else (_NO_MOMENTS, _NO_POLE)
     if compiled.ENABLED and rows.shape[0] in (1, 7):
+        seen = rows.shape[0] == 1 and moments.shape[0] > 0
+
+        def kernel(span, into, run_starts):
+            if seen:
+                compiled.gather_seen(recv[span], emit[span], rows[:, :, span], moments, pole, into)
+            else:
+                compiled.gather(recv[span], emit[span], rows[:, :, span], E_channels, moments, into, run_starts)
+
         if starts is None:
             # Unsorted links: each thread adds into its own copy of ``out``,
             # when there are links enough to pay for the copies (a relink's
@@ -57,11 +141,7 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
             share = -(-recv.size // threads)
             outs = [out] + (spare if spare is not None else [np.zeros_like(out) for _ in range(1, threads)])
             none = np.zeros(0, np.int64)
-
-            def piece(lo, hi):
-                compiled.gather(recv[lo:hi], emit[lo:hi], rows[:, :, lo:hi], E_channels, outs[lo // share], none)
-
-            compiled.parallel_map(piece, recv.size, share)
+            compiled.parallel_map(lambda lo, hi: kernel(slice(lo, hi), outs[lo // share], none), recv.size, share)
             if spare is None:
                 for other in outs[1:]:
                     out += other
@@ -72,15 +152,25 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
 
         def part(a, b):
             lo, hi = cut[a], cut[b]
-            span = slice(ends[lo], ends[hi])
-            compiled.gather(recv[span], emit[span], rows[:, :, span], E_channels, out, starts[lo:hi] - ends[lo])
+            kernel(slice(ends[lo], ends[hi]), out, starts[lo:hi] - ends[lo])
 
         compiled.parallel_map(part, cut.size - 1, 1)
         return out
     n, c = out.shape[0], rows.shape[0]
+
+    def products(r, e, coef):
+        vals = np.take(E_channels, e, axis=1)
+        if c == 1:
+            if moments.shape[0]:
+                vals = seen_irradiance(vals, moments[r, 4:7], e, moments, pole)
+            return np.multiply(vals, coef[0], out=vals)[None]
+        vals = coef * vals[None]
+        if moments.shape[0]:
+            _moment_rows(vals, coef, e, moments)
+        return vals
+
     if starts is None:
-        vals = np.take(E_channels, emit, axis=1)
-        vals = np.multiply(vals, rows[0], out=vals)[None] if c == 1 else rows * vals[None]
+        vals = products(recv, emit, rows)
         for j in range(c):
             for ch in range(3):
                 out[:, j, ch] += np.bincount(recv, weights=vals[j, ch], minlength=n)
@@ -92,8 +182,7 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None):
     ends = np.r_[starts, recv.size]
     for a, b in itertools.pairwise(cut):
         lo, hi = ends[a], ends[b]
-        vals = np.take(E_channels, emit[lo:hi], axis=1)
-        vals = np.multiply(vals, rows[0, :, lo:hi], out=vals)[None] if c == 1 else rows[:, :, lo:hi] * vals[None]
+        vals = products(recv[lo:hi], emit[lo:hi], rows[:, :, lo:hi])
         sums = np.add.reduceat(vals.reshape(c * 3, -1), starts[a:b] - lo, axis=1)
         out[recv[starts[a:b]]] += sums.reshape(c, 3, -1).transpose(2, 0, 1)
     return out

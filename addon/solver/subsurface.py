@@ -16,7 +16,7 @@ import numpy as np
 
 from . import compiled
 from . import links as lk
-from .evaluate import gather, pull_up, push_down
+from .evaluate import emitter_table, gather, pull_up, push_down
 from .hierarchy import node_geometry
 from .hierarchy_clusters import build_cluster_tree
 from .hierarchy_subdivision import build_subdivision_tree, levels_for
@@ -573,7 +573,7 @@ class SubsurfaceSolver:
         E_node = pull_up(self.tree, self.geom, E_leaf)
         parts = self._links
         if self.mode == "on-the-fly":
-            B, t_gather = self._stream(E_node, per_leaf)
+            B, t_gather = self._stream(E_node, E_leaf, per_leaf)
         else:
             if parts is None or (self._moved and self.mode == "render"):
                 parts = self._link()
@@ -581,7 +581,7 @@ class SubsurfaceSolver:
                 parts = self._relink(parts, E_node)
             self._links = parts
             t = time.perf_counter()
-            B = self._evaluate(parts, E_node, per_leaf)
+            B = self._evaluate(parts, E_node, E_leaf, per_leaf)
             t_gather = time.perf_counter() - t
         self._moved = False
         t2 = time.perf_counter()
@@ -605,14 +605,14 @@ class SubsurfaceSolver:
         self._geometry_seconds = 0.0
         return B
 
-    def _stream(self, E_node, per_leaf):
+    def _stream(self, E_node, E_leaf, per_leaf):
         """On the fly: B from refinement rounds whose links get their
         coefficients and are gathered as each round ends, then dropped, so
         that no more than a round's links exist at once (``_evaluate``'s
         result for ``_link``'s links, in a fraction of the memory). Returns B
         and the seconds spent gathering."""
         self._history, self._deferred, self._scores = None, 0, None
-        sums = self._sums(E_node, spare=True)
+        sums = self._sums(E_node, E_leaf, spare=True)
         counts = {"links": 0, "near": 0}
         seconds = np.zeros(3)  # far, near, gather
 
@@ -634,25 +634,29 @@ class SubsurfaceSolver:
         )  # fmt: skip
         return self._finish(sums, per_leaf), float(seconds[2])
 
-    def _sums(self, E_node, spare=False):
+    def _sums(self, E_node, E_leaf, spare=False):
         """What the gathers add into, from ``E_node`` (n, 3), the irradiance
-        pulled up to every node (``pull_up``): the sums at cluster receivers
-        (n, 7, 3; all 7 coefficients) and at leaves (L, 1, 3; the value
-        only), with ``spare`` a copy of each per extra thread (the compiled
-        gather of unsorted links; ``_finish`` adds them up), the irradiance
-        per channel in the coefficients' precision (a mixed product is twice
-        as slow), scaled to at most 1 so that none overflows or underflows
-        it, and that scale."""
+        pulled up to every node (``pull_up``) from ``E_leaf`` (L, 3): the
+        sums at cluster receivers (n, 7, 3; all 7 coefficients) and at
+        leaves (L, 1, 3; the value only), with ``spare`` a copy of each per
+        extra thread (the compiled gather of unsorted links; ``_finish``
+        adds them up), the irradiance per channel in the coefficients'
+        precision (a mixed product is twice as slow), scaled to at most 1 so
+        that none overflows or underflows it, that scale, and what
+        ``gather`` needs for the irradiance that receivers see of cluster
+        emitters (their moments)."""
         peak = float(E_node.max(initial=0.0)) or 1.0
         E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
+        moments = emitter_table(self.tree, self.geom, E_leaf, E_node, peak)
+        emitters = moments, np.array([self.material.sigma_tr, self.material.z_r**2], dtype=lk.COEF_DTYPE)
         threads = compiled.THREADS if spare and compiled.ENABLED else 1
         acc = [np.zeros((self.tree.n_nodes, 7, 3)) for _ in range(threads)]
         leaf = [np.zeros((self.tree.n_leaves, 1, 3)) for _ in range(threads)]
-        return acc, leaf, E_channels, peak
+        return acc, leaf, E_channels, peak, emitters
 
     def _gather(self, links, sums):
         """Add the transport of ``links`` to ``sums`` (``_sums``)."""
-        acc, leaf, E_channels, _ = sums
+        acc, leaf, E_channels, _, emitters = sums
         starts = self._gather_starts(links)
         kc = int(links.bounds[2])
         for run in range(len(lk.RUNS)):
@@ -662,12 +666,13 @@ class SubsurfaceSolver:
             else:
                 rows, out = links.leaf_coef[None, :, lo - kc : hi - kc], leaf
             spare = out[1:] if len(out) > 1 and starts[run] is None else None
-            gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out[0], starts[run], spare)
+            point = emitters if run in (0, 2) else None  # the other runs' emitters are leaves
+            gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out[0], starts[run], spare, point)
 
-    def _evaluate(self, parts, E_node, per_leaf=False):
+    def _evaluate(self, parts, E_node, E_leaf, per_leaf=False):
         """B per input face (or per leaf) from ``E_node`` (n, 3), the
-        irradiance pulled up to every node (``pull_up``)."""
-        sums = self._sums(E_node)
+        irradiance pulled up to every node (``pull_up``) from ``E_leaf``."""
+        sums = self._sums(E_node, E_leaf)
         for links in parts:
             self._gather(links, sums)
         return self._finish(sums, per_leaf)

@@ -12,7 +12,7 @@ import pytest
 
 import addon.solver.links as lk
 from addon.solver import Material, SubsurfaceSolver, compiled, form_factor
-from addon.solver.evaluate import gather, pull_up, push_down
+from addon.solver.evaluate import emitter_table, gather, pull_up, push_down
 from addon.solver.hierarchy import node_geometry
 from addon.solver.hierarchy_clusters import build_cluster_tree
 
@@ -157,6 +157,42 @@ def test_gather_matches(monkeypatch, c):
         np.testing.assert_allclose(a, b, rtol=1e-5)
 
 
+def test_emitter_table_matches(monkeypatch):
+    """Means, centroids and first moments, under a random light."""
+    v, f = ball(3)
+    s = SubsurfaceSolver(v, f, MARBLE)
+    E = np.random.default_rng(5).random((len(f), 3))
+    E_node = pull_up(s.tree, s.geom, E)
+    a, b = both(monkeypatch, emitter_table, s.tree, s.geom, E, E_node, 2.0)
+    assert np.abs(b[s.tree.n_leaves :, 7:]).max() > 0.1
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("c", [1, 7])
+def test_gather_with_moments_matches(monkeypatch, c):
+    """The irradiance receivers see of cluster emitters (``gather_seen`` for
+    leaf receivers, the gradient rows for clusters), sorted and unsorted,
+    with moments large enough to clamp some at zero."""
+    rng = np.random.default_rng(4)
+    n, k = 50, 5000
+    recv, emit = np.sort(rng.integers(0, n, k)), rng.integers(0, n, k)
+    rows = rng.random((c, 3, k)).astype(np.float32)
+    E = rng.random((3, n)).astype(np.float32)
+    moments = np.zeros((n, 16), np.float32)
+    moments[:, :3] = E.T
+    moments[:, 4:7] = rng.uniform(-10.0, 10.0, (n, 3))
+    moments[n // 2 :, 7:] = rng.uniform(-0.3, 0.3, (n - n // 2, 9))
+    pole = np.float32([[0.2, 0.5, 1.0], [0.1, 0.3, 0.5]])
+    starts = np.flatnonzero(np.r_[True, recv[1:] != recv[:-1]])
+    for s in (starts, None):
+        a, b = both(
+            monkeypatch, lambda s: gather(recv, emit, rows, E, np.zeros((n, c, 3)), s, None, (moments, pole)), s
+        )
+        np.testing.assert_allclose(a, b, rtol=1e-5)
+        plain = gather(recv, emit, rows, E, np.zeros((n, c, 3)), s)
+        assert np.abs(a - plain).max() > 1e-2 * np.abs(plain).max()
+
+
 @pytest.mark.parametrize("hierarchy", ["clusters", "subdivision"])
 def test_node_geometry_matches(monkeypatch, hierarchy):
     """Every node's area, centroid, normal, flatness, radius, second moment
@@ -216,7 +252,7 @@ def test_concatenate_matches(monkeypatch):
     for run in range(len(lk.RUNS)):
         r = a.recv[a.bounds[run] : a.bounds[run + 1]]
         assert np.all(np.diff(r) >= 0)
-    np.testing.assert_allclose(s._evaluate([a], pull_up(s.tree, s.geom, E)), B, rtol=1e-5)
+    np.testing.assert_allclose(s._evaluate([a], pull_up(s.tree, s.geom, E), E), B, rtol=1e-5)
 
 
 def test_budget_priority_matches(monkeypatch):

@@ -29,6 +29,28 @@ def test_accuracy_against_brute_force_on_a_ball(light):
     assert rms <= 0.01 and mx <= 0.05, (rms, mx)
 
 
+def test_uneven_light_is_seen_through_the_emitters_moments(monkeypatch):
+    """Stripes of light on a 4 cm ball, at the default tolerance and at the
+    viewport's 0.2: cluster emitters taken at their mean irradiance erred
+    by a first-order term; with their first moments (``gather``) the RMS
+    error against brute force falls (here 1.5e-3 to 6.6e-4 at 0.1, 3.8e-3
+    to 3.3e-3 at 0.2), and the max stays within the floors."""
+    import addon.solver.subsurface as ss
+
+    table = ss.emitter_table
+    v, f = ball(3, radius=20.0)
+    m = Material.preset("marble")
+    x = v[f].mean(axis=1)[:, 0]
+    E = np.where(np.sin(x * 0.3) > 0.0, 1.0, 0.05)[:, None] * np.ones(3)
+    R = brute_force_radiosity(v, f, E, m)
+    for tolerance in (0.1, 0.2):
+        rms, mx = _rel(SubsurfaceSolver(v, f, m, tolerance=tolerance).face_radiosity(E), R)
+        with monkeypatch.context() as mp:
+            mp.setattr(ss, "emitter_table", lambda *args: table(*args) * (np.arange(16) < 7))
+            rms_mean, _ = _rel(SubsurfaceSolver(v, f, m, tolerance=tolerance).face_radiosity(E), R)
+        assert rms < 0.9 * rms_mean and rms <= 0.01 and mx <= 0.05, (tolerance, rms, rms_mean, mx)
+
+
 @pytest.mark.skipif(not MODELS.is_dir(), reason="the shared test models (../shared/models) are not on this machine")
 def test_accuracy_against_brute_force_on_a_real_mesh():
     """woody.obj, a flat figure of 1,267 triangles, scaled to 10 cm."""
