@@ -474,10 +474,10 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
 def gather_seen(recv, emit, rows, moments, pole, out):
     """``gather`` for leaf receivers (``rows`` (1, 3, k)), with the
     irradiance each receiver sees of its emitter
-    (``evaluate.seen_irradiance``) from ``moments`` (n, 16): per node its
-    mean irradiance, a zero, its centroid and its first moment
-    (channel-major; a leaf's is zero), and ``pole`` (2, 3): ``sigma_tr`` and
-    ``z_r^2`` per channel. Links in a row with one receiver sum in
+    (``evaluate.seen_irradiance``) from ``moments`` (n, 16), as
+    ``evaluate.emitter_table`` makes them (a leaf's moment is zero, and
+    counts for nothing), and ``pole`` (2, 3): ``sigma_tr`` and ``z_r^2``
+    per channel. Links in a row with one receiver sum in
     registers.
 
     Blocks of links: each link's emitter row is read once (one cache line;

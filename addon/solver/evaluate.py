@@ -50,61 +50,81 @@ def irradiance_moments(tree, geom, E):
 
 def emitter_table(tree, geom, E, E_node, peak):
     """What ``gather`` reads of each node (n, 16) in single precision: its
-    mean irradiance ``E_node`` (n, 3) and its first moment
-    (``irradiance_moments`` of E (L, 3), channel-major), both over
-    ``peak``, around a zero and its centroid. One row a node (64 bytes, a
-    cache line)."""
+    mean irradiance ``E_node`` (n, 3) over ``peak``, a zero, its centroid,
+    and its first moment (``irradiance_moments`` of E (L, 3),
+    channel-major) over ``peak``. One row a node (64 bytes, a cache
+    line)."""
     out = np.empty((len(geom.area), 16), np.float32)
+    out[:, 3] = 0.0
     if compiled.ENABLED:
         x = geom.centroid - geom.centroid[tree.root]
         E = np.ascontiguousarray(E, np.float64)
         args = (tree.order, geom.area, x, geom.centroid, tree.leaf_lo, tree.leaf_hi, tree.n_leaves, E, E_node)
         compiled.emitter_table(*args, 1.0 / peak, out)
         return out
-    out[:, :3], out[:, 3], out[:, 4:7] = E_node / peak, 0.0, geom.centroid
+    out[:, :3], out[:, 4:7] = E_node / peak, geom.centroid
     out[:, 7:] = irradiance_moments(tree, geom, E).reshape(-1, 9) / peak
     return out
 
 
-def seen_irradiance(E_emit, x_recv, emit, moments, pole):
+def seen_irradiance(E_emit, recv, emit, moments, pole):
     """The irradiance (3, k) of each leaf receiver's emitter as the receiver
     sees it, in place of ``E_emit`` (3, k), its mean: a cluster emitter's
-    first moment ``mu`` (``irradiance_moments``; a leaf's is zero) adds
-    ``grad F . mu / F``, with ``F`` the real pole's term of the dipole at
-    the centroids' distance d (``s^2 = d^2 + z_r^2``), whose relative
-    gradient is ``-(sigma_tr^2 / (1 + sigma_tr s) + 3 / s^2) w`` along the
-    offset w to the emitter. An emitter lit on the receiver's side counts
-    for more than its mean, one lit on the far side for less (the mean alone
-    errs by a first-order term where the light is uneven, docs/design.md).
-    Never negative, and bounded where the centroids meet.
+    first moment ``mu`` (``irradiance_moments``) adds ``grad F . mu / F``,
+    with ``F`` the real pole's term of the dipole at the centroids'
+    distance d (``s^2 = d^2 + z_r^2``), whose relative gradient is
+    ``-(sigma_tr^2 / (1 + sigma_tr s) + 3 / s^2) w`` along the offset w to
+    the emitter. An emitter lit on the receiver's side counts for more than
+    its mean, one lit on the far side for less (the mean alone errs by a
+    first-order term where the light is uneven, docs/design.md). Never
+    negative, and bounded where the centroids meet.
 
-    x_recv (k, 3) receivers' centroids; ``moments`` as ``gather``'s; pole
-    (2, 3): ``sigma_tr`` and ``z_r^2`` per channel."""
-    m = moments[emit]
-    w = m[:, 4:7] - x_recv
-    s2 = np.einsum("kj,kj->k", w, w)[None] + pole[1][:, None]
-    dots = np.einsum("kcj,kj->ck", m[:, 7:].reshape(-1, 3, 3), w)
-    factor = (pole[0] ** 2)[:, None] / (1.0 + pole[0][:, None] * np.sqrt(s2)) + 3.0 / s2
-    return np.maximum(E_emit - factor * dots, 0.0)
+    recv, emit (k,); ``moments`` as ``gather``'s; pole (2, 3): ``sigma_tr``
+    and ``z_r^2`` per channel."""
+    return _seen(E_emit, recv, emit, _columns(moments), pole)
 
 
-def _moment_rows(products, rows, emit, moments):
+def _columns(moments):
+    """``moments``' centroids (3, n) and first moments (9, n), a contiguous
+    row per coordinate (``np.take`` from a row is several times faster
+    than of rows or from a strided column)."""
+    return np.ascontiguousarray(moments[:, 4:7].T), np.ascontiguousarray(moments[:, 7:].T)
+
+
+def _seen(E_emit, recv, emit, columns, pole):
+    """``seen_irradiance`` from ``_columns``, for every link (a leaf's
+    moment is zero: selecting the clusters' links cost more than it
+    saved)."""
+    x, mu = columns
+    w = [np.take(x[j], emit) - np.take(x[j], recv) for j in range(3)]
+    dd = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+    for c in range(3):
+        s2 = dd + pole[1, c]
+        dots = sum(w[j] * np.take(mu[3 * c + j], emit) for j in range(3))
+        factor = pole[0, c] ** 2 / (1.0 + pole[0, c] * np.sqrt(s2)) + 3.0 / s2
+        E_emit[c] = np.maximum(E_emit[c] - factor * dots, 0.0)
+    return E_emit
+
+
+def _moment_rows(products, rows, emit, columns):
     """For cluster receivers (``rows`` (7, 3, k)), ``seen_irradiance`` in
     the value ``products[0]`` (3, k) through the links' own position
     gradient (minus the gradient in the emitter's position): exact for both
     poles; clamped at zero where the moment moves it."""
-    change = np.einsum("jck,kcj->ck", rows[1:4], moments[emit, 7:].reshape(-1, 3, 3))
-    products[0] = np.maximum(products[0] - change, np.minimum(products[0], 0.0))
+    mu = columns[1]
+    for c in range(3):
+        change = sum(rows[1 + j, c] * np.take(mu[3 * c + j], emit) for j in range(3))
+        v = products[0, c]
+        products[0, c] = np.maximum(v - change, np.minimum(v, 0.0))
 
 
 def gather(recv, emit, rows, E_channels, out, starts=None, spare=None, emitters=None):
     """Add to ``out`` (n, c, 3) the sum over links of ``coefficient *
     E[emit]`` at each receiver node. With ``emitters``, the irradiance each
     receiver sees of its emitter instead (``seen_irradiance`` for leaf
-    receivers, ``_moment_rows`` for clusters): moments (n, 16), per node
-    its mean irradiance, a zero, its centroid and its first moment
-    (``irradiance_moments``, channel-major); pole (2, 3), ``sigma_tr`` and
-    ``z_r^2`` per channel.
+    receivers, ``_moment_rows`` for clusters): moments (n, 16), per node as
+    ``emitter_table`` makes them; pole (2, 3), ``sigma_tr`` and ``z_r^2``
+    per channel.
 
     recv, emit (k,); rows (c, 3, k): coefficient c, channel, link, each row
     contiguous (numpy is several times slower on a (k, c, 3) layout, whose
@@ -157,16 +177,17 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None, emitters=
         compiled.parallel_map(part, cut.size - 1, 1)
         return out
     n, c = out.shape[0], rows.shape[0]
+    columns = _columns(moments) if moments.shape[0] else None
 
     def products(r, e, coef):
         vals = np.take(E_channels, e, axis=1)
         if c == 1:
-            if moments.shape[0]:
-                vals = seen_irradiance(vals, moments[r, 4:7], e, moments, pole)
+            if columns is not None:
+                vals = _seen(vals, r, e, columns, pole)
             return np.multiply(vals, coef[0], out=vals)[None]
         vals = coef * vals[None]
-        if moments.shape[0]:
-            _moment_rows(vals, coef, e, moments)
+        if columns is not None:
+            _moment_rows(vals, coef, e, columns)
         return vals
 
     if starts is None:

@@ -105,11 +105,11 @@ def test_seen_irradiance_follows_the_kernel_across_a_cluster():
     mean = E_points.mean(axis=0)
     mu = 0.5 * (E_points[0] * -h + E_points[1] * h)  # per channel, along x
     for d in (8.0, 0.6, 0.0):
-        moments = np.zeros((2, 16), np.float32)
+        moments = np.zeros((2, 16), np.float32)  # a leaf receiver at the origin, the cluster
         moments[1, 4] = d
         moments[1, 7::3] = mu
         E_mean = mean[:, None].astype(np.float32)
-        seen = seen_irradiance(E_mean, np.zeros((1, 3), np.float32), np.array([1]), moments, pole)[:, 0]
+        seen = seen_irradiance(E_mean, np.array([0]), np.array([1]), moments, pole)[:, 0]
         if d == 0.0:
             np.testing.assert_allclose(seen, mean)
             continue
