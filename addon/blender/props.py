@@ -27,8 +27,9 @@ PRESET_ITEMS = [
 # incremental, stay within a quarter of the solver's accuracy floors (RMS at
 # most 2.5e-3, max 1.2e-2; docs/benchmarks.md, Tolerance by mesh; 0.3 comes
 # near a third), for 15% fewer links and faster re-shading while posing
-# (docs/blender.md). A shadowing back light makes them several times larger
-# (docs/limitations.md, Accuracy under uneven light).
+# (docs/blender.md). Under a shadowing back light they are about 2.4 times
+# those under even light, within the floors (RMS 5.1e-3, max 4.3e-2 on the
+# benchmark's Suzanne; docs/limitations.md, Accuracy under uneven light).
 VIEWPORT_TOLERANCE = 0.2
 MODES = {"RENDER": "render", "INCREMENTAL": "incremental", "ON_THE_FLY": "on-the-fly"}
 HIERARCHIES = {"AUTO": "auto", "CLUSTERS": "clusters", "SUBDIVISION": "subdivision"}
