@@ -329,13 +329,13 @@ def _moment_terms(M, row, d0, d1, d2, a0, a1, a2):
 # fmt: off
 @_jit
 def far_coefficients(centroid, normal, area, second_moment, triangles, order, r, e, cubature, gradients,
-                     offset, z, sigma, scale, clearance, out):
+                     offset, z, sigma, scale, clearance, dead, out):
 # fmt: on
     """``links.far_coefficients`` (``links._sampled``) into ``out`` (7, 3, k),
     or (1, 3, k) without ``gradients``: per link, the emitter's centroid with
     its second moment, or its triangle's 7-point rule (``cubature``), at the
     receiver's six poles, with the receiver's second moment when
-    ``gradients``.
+    ``gradients``; zero for links ``dead`` (k,) bool, unless it is empty.
 
     Blocks of emitter samples (a link's centroid, or its seven points): the
     products each sample shares between the poles are read into contiguous
@@ -358,9 +358,13 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
     val, u = np.empty((6, _SAMPLES), np.float32), np.empty((6, _SAMPLES), np.float32)
     clear2 = ((clearance * z) ** 2).astype(np.float32)
     k = r.shape[0]
+    live = np.ones(per_block, np.bool_)
     for lo in range(0, k, per_block):
         n_links = min(per_block, k - lo)
         m = n_links * nq
+        if dead.shape[0]:
+            for i in range(n_links):
+                live[i] = not dead[lo + i]
         for i in range(n_links):
             a, b = r[lo + i], e[lo + i]
             a0, a1, a2 = normal[a, 0], normal[a, 1], normal[a, 2]
@@ -435,18 +439,19 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
                 f, g1, g2 = _F(sc), _F(c1), _F(c2)
                 row = out[0, ch]
                 for i in range(n_links):
-                    row[lo + i] = f * (v1[i] + v2[i])
+                    row[lo + i] = f * (v1[i] + v2[i]) if live[i] else _ZERO
                 if gradients:
                     # One sample a link: its sums below are single terms.
                     px, py, pz, qx, qy, qz = out[1, ch], out[2, ch], out[3, ch], out[4, ch], out[5, ch], out[6, ch]
                     for i in range(n_links):
                         t0, t1, t2 = u1[i] + u2[i], g1 * u1[i] + g2 * u2[i], g1 * g1 * u1[i] + g2 * g2 * u2[i]
-                        px[lo + i] = f * (N0[i] * t1 - D0[i] * t0)
-                        py[lo + i] = f * (N1[i] * t1 - D1[i] * t0)
-                        pz[lo + i] = f * (N2[i] * t1 - D2[i] * t0)
-                        qx[lo + i] = f * (N0[i] * t2 - D0[i] * t1)
-                        qy[lo + i] = f * (N1[i] * t2 - D1[i] * t1)
-                        qz[lo + i] = f * (N2[i] * t2 - D2[i] * t1)
+                        on = live[i]
+                        px[lo + i] = f * (N0[i] * t1 - D0[i] * t0) if on else _ZERO
+                        py[lo + i] = f * (N1[i] * t1 - D1[i] * t0) if on else _ZERO
+                        pz[lo + i] = f * (N2[i] * t1 - D2[i] * t0) if on else _ZERO
+                        qx[lo + i] = f * (N0[i] * t2 - D0[i] * t1) if on else _ZERO
+                        qy[lo + i] = f * (N1[i] * t2 - D1[i] * t1) if on else _ZERO
+                        qz[lo + i] = f * (N2[i] * t2 - D2[i] * t1) if on else _ZERO
                 continue
             for i in range(n_links):
                 value, U1, U2, DU0, DU1, DU2, DV0, DV1, DV2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
@@ -458,6 +463,10 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
                         U2 += w2
                         DU0, DU1, DU2 = DU0 + D0[j] * w0, DU1 + D1[j] * w0, DU2 + D2[j] * w0
                         DV0, DV1, DV2 = DV0 + D0[j] * w1, DV1 + D1[j] * w1, DV2 + D2[j] * w1
+                if not live[i]:
+                    for a in range(out.shape[0]):
+                        out[a, ch, lo + i] = 0.0
+                    continue
                 out[0, ch, lo + i] = sc * value
                 if gradients:
                     j = i * nq
@@ -1506,6 +1515,22 @@ def merge_write(recv, emit, epoch, bounds, dead, cluster_coef, leaf_coef, n, sta
                 k = at - out_cluster.shape[2]
                 for c in range(3):
                     out_leaf[c, k] = leaf_coef[c, i - kc]
+
+
+@_jit
+def changed_links(bad_e, bad_r, cubature, cuts, head, out):
+    """``links.changed_links`` into ``out`` (k,) int64; returns how many.
+    One pass, against numpy's five over 3.1M links."""
+    count = 0
+    whole = head.shape[0] == 0
+    for i in range(bad_e.shape[0]):
+        if not (whole or head[i]):
+            continue
+        in_cubature = (cuts[1] <= i < cuts[2]) or (cuts[3] <= i < cuts[4])
+        if not (bad_e[i] <= 1.0 and bad_r[i] <= 1.0 and cubature[i] == in_cubature):
+            out[count] = i
+            count += 1
+    return count
 
 
 @_jit

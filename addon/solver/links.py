@@ -324,6 +324,24 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
     return np.concatenate(far), np.concatenate(cub), np.concatenate(near), tested
 
 
+def changed_links(bad_e, bad_r, cubature, cuts, head=None):
+    """The tested far links (indices into the (k,) results of
+    ``link_badness``) that the oracle now rejects or would give the other
+    emitter rule, those of runs 1 and 3 (``cuts`` (6,): where the runs
+    begin among the tested links) being the 7-point ones; only among
+    ``head`` (k,) bool if given."""
+    if compiled.ENABLED:
+        out = np.empty(bad_e.shape[0], np.int64)
+        n = compiled.changed_links(bad_e, bad_r, cubature, cuts, np.zeros(0, bool) if head is None else head, out)
+        return out[:n]
+    in_cubature = np.zeros(bad_e.shape[0], dtype=bool)
+    in_cubature[cuts[1] : cuts[2]] = in_cubature[cuts[3] : cuts[4]] = True
+    same = (bad_e <= 1.0) & (bad_r <= 1.0) & (cubature == in_cubature)
+    if head is not None:
+        same |= ~head
+    return np.flatnonzero(~same)
+
+
 def _no_links():
     """Empty far (k, 2), cubature (k,) and near (j, 2) arrays that own their
     data (``compiled.refine_round`` grows them in place)."""
@@ -507,10 +525,11 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
     return bad_e, bad_r, cubature
 
 
-def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=True, out=None):
+def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=True, out=None, dead=None):
     """Coefficients (7, 3, k) of far links (``Links.cluster_coef``), or
     (1, 3, k) without ``gradients`` (leaf receivers, evaluated at their own
-    centroid); written into ``out`` if given.
+    centroid); written into ``out`` if given; zero for links ``dead`` (k,)
+    bool if given (``Links.kill``'s, without a pass of its own).
 
     An emitter is its centroid with a second-order correction from its second
     moment M, or, if ``cubature`` (bool, for all k links), its triangle's
@@ -530,12 +549,13 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
         out = np.empty((7 if gradients else 1, 3, k))
     if compiled.ENABLED:
         offset, z, sigma = pole_offsets(material)
+        dead = np.zeros(0, bool) if dead is None else dead
 
         def part(lo, hi):
             compiled.far_coefficients(
                 geom.centroid, geom.normal, geom.area, geom.second_moment, triangles, tree.order, r[lo:hi],
                 e[lo:hi], bool(cubature), bool(gradients), offset, z, sigma, material.alpha_prime / (4.0 * np.pi),
-                POLE_CLEARANCE, out[:, :, lo:hi],
+                POLE_CLEARANCE, dead[lo:hi], out[:, :, lo:hi],
             )  # fmt: skip
 
         compiled.parallel_map(part, k)
@@ -568,6 +588,8 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
 
     # Blocks small enough for the temporaries to stay in cache (3x faster).
     _for_blocks(block, k, _BLOCK // 7 if cubature else _BLOCK)
+    if dead is not None:
+        out[:, :, dead] = 0.0
     return out
 
 

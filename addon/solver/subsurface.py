@@ -224,8 +224,8 @@ class SubsurfaceSolver:
             lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
             # A run whose live links are all redone (``redo`` holds live
             # links only) is computed whole, in place, its dead links zeroed
-            # again after; the others' indices are found (a whole-mesh
-            # deformation's took 9 ms a solve at 32K).
+            # again (by the far kernels, or after); the others' indices are
+            # found (a whole-mesh deformation's took 9 ms a solve at 32K).
             n_dead = 0 if redo is None else np.count_nonzero(links.dead[lo:hi])
             whole = redo is None or np.count_nonzero(redo[lo:hi]) == hi - lo - n_dead
             idx = slice(lo, hi) if whole else lo + np.flatnonzero(redo[lo:hi])
@@ -246,15 +246,16 @@ class SubsurfaceSolver:
                 args = (self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, out[0], point)
                 out = lk.near_coefficients(*args)[None]
             else:
-                out = lk.far_coefficients(
-                    self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, run < 2, out
-                )
+                # A whole run's dead links come out zero, as ``Links.kill`` leaves them.
+                dead = links.dead[lo:hi] if whole and n_dead else None
+                args = (self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, run < 2)
+                out = lk.far_coefficients(*args, out, dead)
             if not whole:
                 if compiled.ENABLED:
                     compiled.scatter_columns(store, at, out)
                 else:
                     store[:, :, at] = out
-            elif n_dead:
+            elif n_dead and run == 4:
                 links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
             seconds[run == 4] += time.perf_counter() - t
         return seconds
@@ -498,16 +499,9 @@ class SubsurfaceSolver:
             idx = None if dense else np.flatnonzero(head)
             r, e = (p.recv[: head.size], p.emit[: head.size]) if dense else (p.recv[idx], p.emit[idx])
             bad_e, bad_r, cubature = lk.link_badness(single, is_leaf, r, e, self.material, self.oracle)
-            ok = (bad_e <= 1.0) & (bad_r <= 1.0)
-            # The cubature runs (1 and 3) of the tested links.
             cuts = p.bounds if dense else np.searchsorted(idx, p.bounds)
-            in_cubature = np.zeros(r.size, dtype=bool)
-            in_cubature[cuts[1] : cuts[2]] = in_cubature[cuts[3] : cuts[4]] = True
-            same = ok & (cubature == in_cubature)
-            if dense:
-                same |= ~head
-            changed = np.flatnonzero(~same)
-            fail = ~ok[changed]
+            changed = lk.changed_links(bad_e, bad_r, cubature, cuts, head if dense else None)
+            fail = ~((bad_e[changed] <= 1.0) & (bad_r[changed] <= 1.0))
             r, e, cubature = r[changed], e[changed], cubature[changed]
             restart.append(np.stack([r[fail], e[fail]], axis=1))
             switch.append(np.stack([r[~fail], e[~fail]], axis=1))
@@ -527,7 +521,9 @@ class SubsurfaceSolver:
         seconds = [0.0, 0.0]
         for p, redo in [*zip(parts, stale, strict=True), (new, None)]:
             seconds = np.add(seconds, self._coefficients(p, redo))
-            if redo is not None:
+            if redo is not None and np.count_nonzero(redo) == p.count:
+                p.epoch[:] = now  # dead links' epochs count for nothing
+            elif redo is not None:
                 p.epoch[redo] = now
         kept, masks = [], []
         for p, m in [*zip(parts, stale, strict=True), (new, np.ones(new.recv.shape[0], dtype=bool))]:

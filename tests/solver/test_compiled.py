@@ -87,10 +87,36 @@ def test_far_coefficients_match(monkeypatch, scene):
     pick = far[rng.choice(far.shape[0], 4000, replace=False)]
     leaf_emitters = pick[tree.is_leaf[pick[:, 1]]]
     for r, e, cubature in ((pick[:, 0], pick[:, 1], False), (leaf_emitters[:, 0], leaf_emitters[:, 1], True)):
+        dead = rng.random(r.shape[0]) < 0.2
         for gradients in (True, False):
             a, b = both(monkeypatch, lk.far_coefficients, tree, g, v[f], r, e, cubature, MARBLE, gradients)
             assert np.all(np.isfinite(a)) and np.abs(a).max() > 0
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6 * np.abs(b).max())
+            # Links marked dead come out zero, the others as they were.
+            c, d = both(monkeypatch, lk.far_coefficients, tree, g, v[f], r, e, cubature, MARBLE, gradients, None, dead)
+            for x in (c, d):
+                assert np.all(x[:, :, dead] == 0.0)
+            assert np.array_equal(c[:, :, ~dead], a[:, :, ~dead]) and np.array_equal(d[:, :, ~dead], b[:, :, ~dead])
+
+
+def test_changed_links_match(monkeypatch):
+    """The tested links the oracle rejects or gives the other emitter rule,
+    among all or among ``head``: the numpy code's, and by hand."""
+    rng = np.random.default_rng(4)
+    k = 5000
+    bad_e, bad_r = (rng.random(k).astype(np.float32) * 1.3 for _ in range(2))
+    bad_e[::97] = np.inf
+    cubature = rng.random(k) < 0.3
+    cuts = np.array([0, 1000, 1800, 3000, 4100, k])
+    head = rng.random(k) < 0.7
+    in_cubature = np.zeros(k, bool)
+    in_cubature[1000:1800] = in_cubature[3000:4100] = True
+    expect = ~((bad_e <= 1) & (bad_r <= 1) & (cubature == in_cubature))
+    for h in (None, head):
+        a, b = both(monkeypatch, lk.changed_links, bad_e, bad_r, cubature, cuts, h)
+        assert np.array_equal(a, b)
+        assert np.array_equal(a, np.flatnonzero(expect if h is None else expect & head))
+        assert 100 < a.size < k
 
 
 def test_form_factors_match(monkeypatch):
@@ -401,7 +427,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     used = ["link_badness", "round_write", "round_write_runs", "arrange", "far_coefficients",
             "form_factor", "gather", "push_down", "staleness", "turn_gradients", "face_frames", "point_scale",
             "project_perspective", "rasterize_depth", "shadow_visibility", "light_sum", "pull_up",
-            "scatter_columns", "rigid_bodies", "epoch_count"]  # fmt: skip
+            "scatter_columns", "rigid_bodies", "epoch_count", "changed_links"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
