@@ -179,18 +179,22 @@ def _exp_parts(x):
 
 # fmt: off
 @_jit
-def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z_r, z_v, sigma, transport_scale,
+def link_badness(table, normal, r, e, z_r, z_v, sigma, transport_scale,
                  absolute, relative, emitter_scale, receiver_scale, bad_e, bad_r, cubature, n_leaves, radius64,
                  child_ptr, action, counts):
 # fmt: on
     """``links._link_badness`` for the default oracle, into ``bad_e``,
     ``bad_r`` (k,) and ``cubature`` (k,) bool, in single precision as the
-    numpy code (every float argument float32). ``transport_scale`` (3,) is
-    ``alpha'/(4 pi)``; ``absolute`` (3,) the oracle's absolute budget per
-    channel (``absolute * R_d total``).
+    numpy code (every float argument float32). ``table`` (n, 8) holds each
+    node's centroid, radius, area, leaf flag (1 or 0) and normal spread, so
+    that an emitter is one cache line (``links._Single.table``);
+    ``transport_scale`` (3,) is ``alpha'/(4 pi)``; ``absolute`` (3,) the
+    oracle's absolute budget per channel (``absolute * R_d total``).
 
     Blocks of links: their nodes' geometry is read into contiguous arrays
-    first, then each channel is one loop of plain arithmetic over the block
+    first (an emitter's from one row of ``table``: the 3.1M far links of
+    the 32K wobble took 34-36 against 50-52 ms from five arrays, on two
+    threads), then each channel is one loop of plain arithmetic over the block
     (no branch, no call: divisions by the budget become products with its
     reciprocal and the exponentials are ``_exp_parts``), which the compiler
     turns into 8-wide vector instructions: 26 against 59 ns a test, the same
@@ -219,22 +223,23 @@ def link_badness(centroid, normal, radius, area, normal_spread, is_leaf, r, e, z
         m = min(_BLOCK, k - lo)
         for j in range(m):
             a, b = r[lo + j], e[lo + j]
-            w0 = centroid[b, 0] - centroid[a, 0]
-            w1 = centroid[b, 1] - centroid[a, 1]
-            w2 = centroid[b, 2] - centroid[a, 2]
+            w0 = table[b, 0] - table[a, 0]
+            w1 = table[b, 1] - table[a, 1]
+            w2 = table[b, 2] - table[a, 2]
             wN[j] = w0 * normal[a, 0] + w1 * normal[a, 1] + w2 * normal[a, 2]
             ww[j] = w0 * w0 + w1 * w1 + w2 * w2
-            x = radius[b]
+            x = table[b, 3]
             r_e[j] = x
-            if is_leaf[a]:
+            leaf = table[a, 5] > _ZERO
+            if leaf:
                 reach[j], r_r[j] = x, _ZERO
             else:
-                reach[j], r_r[j] = radius[a] + x, max(radius[a], zv_max * normal_spread[a])
-            leaf_e[j] = _ONE if is_leaf[b] else _ZERO
-            area_e[j] = area[b]
+                reach[j], r_r[j] = table[a, 3] + x, max(table[a, 3], zv_max * table[a, 6])
+            leaf_e[j] = table[b, 5]
+            area_e[j] = table[b, 4]
             be[j], br[j], cub[j], over[j] = _ZERO, _ZERO, _ZERO, _ZERO
             if rounds:
-                leaf_a[j], rad_a[j], rad_b[j] = is_leaf[a], radius64[a], radius64[b]
+                leaf_a[j], rad_a[j], rad_b[j] = leaf, radius64[a], radius64[b]
         for c in range(3):
             zr, zv, sg = z_r[c], z_v[c], sigma[c]
             inv_absolute = _ONE / absolute[c]

@@ -379,10 +379,11 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
         transport, budget = m.alpha_prime / (4.0 * np.pi), oracle.absolute * m.total_diffuse_reflectance
         constants = tuple(np.asarray(x, np.float32) for x in (m.z_r, m.z_v, m.sigma_tr, transport, budget))
         scalars = tuple(np.float32(x) for x in (oracle.relative, oracle.emitter_scale, oracle.receiver_scale))
+        table = geom.table(is_leaf)
 
         def part(lo, hi):
             compiled.link_badness(
-                geom.centroid, geom.normal, geom.radius, geom.area, geom.normal_spread, is_leaf, r[lo:hi], e[lo:hi],
+                table, geom.normal, r[lo:hi], e[lo:hi],
                 *constants, *scalars, bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi], n_leaves, radius64, child_ptr,
                 action[lo:hi] if action.size else action, counts[lo // size if size else 0],
             )  # fmt: skip
@@ -405,6 +406,22 @@ class _Single:
     def __init__(self, geom):
         for name in ("centroid", "normal", "radius", "area", "normal_spread"):
             setattr(self, name, getattr(geom, name).astype(np.float32))
+        self._table = None
+
+    def table(self, is_leaf):
+        """Per node (n, 8): centroid, radius, area, leaf flag (1 or 0),
+        normal spread, one 32-byte row on a 32-byte boundary, made once: the
+        compiled oracle reads an emitter's from one cache line (four
+        arrays took four)."""
+        if self._table is None:
+            n = self.radius.shape[0]
+            buf = np.zeros(n * 8 + 8, dtype=np.float32)
+            skip = (-buf.ctypes.data % 32) // 4
+            t = buf[skip : skip + n * 8].reshape(n, 8)
+            t[:, :3], t[:, 3], t[:, 4] = self.centroid, self.radius, self.area
+            t[:, 5], t[:, 6] = is_leaf, self.normal_spread
+            self._table = t
+        return self._table
 
 
 def oracle_geometry(geom, oracle):

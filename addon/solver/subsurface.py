@@ -326,14 +326,14 @@ class SubsurfaceSolver:
                 # animation's first frame again): those links, not the ones
                 # refined since, so that B is what it was.
                 return self._link()
-            # A 64th of the links first, in runs of 64 (every 64th link is
-            # a cache miss each: 16-21 against 7-8 ms on a Suzanne pose): a
-            # whole-mesh deformation re-tests every link, without scoring
-            # them all.
+            # A 256th of the links first, in runs of 64 (every 64th link is
+            # a cache miss each: 16-21 against 7-8 ms on a Suzanne pose; a
+            # 64th took 6.5 ms of a 32K wobble's frame): a whole-mesh
+            # deformation re-tests every link, without scoring them all.
             sample = []
             for p in parts:
                 k = p.recv.shape[0]
-                every = (np.arange(0, k, 64 * 64)[:, None] + np.arange(64)).ravel()
+                every = (np.arange(0, k, 256 * 64)[:, None] + np.arange(64)).ravel()
                 every = every[every < k]
                 sample.append(every[~p.dead[every]])
             hits = sum(
