@@ -749,6 +749,13 @@ def warm_up():
                 for w in (cap, v * np.array([1.0, 1.0, 1.2])):
                     s.update_geometry(w)
                     s.face_radiosity(E)
+                if mode == "incremental":
+                    # An update budget's ranking, and the merge of parts
+                    # that many updates lead to.
+                    s.update_budget = 1000
+                    s.update_geometry(cap)
+                    s.face_radiosity(E)
+                    lk.concatenate(s._links)
             lights = [Light("POINT", np.ones(3), position=np.array([200.0, 0.0, 0.0])), Light("SUN", np.ones(3))]
             face_irradiance(v, f, lights, None, 1.3)
         except Exception as exc:

@@ -427,7 +427,8 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     used = ["link_badness", "round_write", "round_write_runs", "arrange", "far_coefficients",
             "form_factor", "gather", "push_down", "staleness", "turn_gradients", "face_frames", "point_scale",
             "project_perspective", "rasterize_depth", "shadow_visibility", "light_sum", "pull_up",
-            "scatter_columns", "rigid_bodies", "epoch_count", "changed_links"]  # fmt: skip
+            "scatter_columns", "rigid_bodies", "epoch_count", "changed_links", "priority", "merge_count",
+            "merge_write"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
