@@ -193,7 +193,7 @@ def link_badness(table, normal, r, e, z_r, z_v, sigma, transport_scale,
 
     Blocks of links: their nodes' geometry is read into contiguous arrays
     first (an emitter's from one row of ``table``: the 3.1M far links of
-    the 32K wobble took 34-36 against 50-52 ms from five arrays, on two
+    the 32K wobble took 34-36 against 50-52 ms from four arrays, on two
     threads), then each channel is one loop of plain arithmetic over the block
     (no branch, no call: divisions by the budget become products with its
     reciprocal and the exponentials are ``_exp_parts``), which the compiler
