@@ -521,10 +521,9 @@ class SubsurfaceSolver:
         seconds = [0.0, 0.0]
         for p, redo in [*zip(parts, stale, strict=True), (new, None)]:
             seconds = np.add(seconds, self._coefficients(p, redo))
-            if redo is not None and np.count_nonzero(redo) == p.count:
-                p.epoch[:] = now  # dead links' epochs count for nothing
-            elif redo is not None:
-                p.epoch[redo] = now
+            if redo is not None:
+                # All at once when every live link was redone (dead links' epochs count for nothing).
+                p.epoch[slice(None) if np.count_nonzero(redo) == p.count else redo] = now
         kept, masks = [], []
         for p, m in [*zip(parts, stale, strict=True), (new, np.ones(new.recv.shape[0], dtype=bool))]:
             if p.count:
