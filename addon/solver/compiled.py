@@ -1000,6 +1000,212 @@ def _series_block(n, use, R, t1, Lk, h, sigma, s_far, area, tol, max_terms, work
         value[j] = total[j] if N[j] <= max_terms else np.nan
 
 
+# Single-precision counterparts of the series form's arithmetic: Cephes'
+# split of ln 2, and the series' lengths for float32's 6e-8.
+_LN2_HI32, _LN2_LO32 = _F(0.693359375), _F(-2.12194440e-4)
+_SQRT2_32, _TAN_PI8_32, _FLT_MIN, _FLT_MAX = _F(math.sqrt(2.0)), _F(math.sqrt(2.0) - 1.0), _F(1.17549435e-38), \
+    _F(3.4028235e38)
+_INV_ODD32 = np.array([1.0 / (2 * i + 1) for i in range(6)], np.float32)
+_ATAN_SERIES32 = np.array([(-1.0) ** i / (2 * i + 1) for i in range(6)], np.float32)
+_PI32, _HALF_PI32, _QUARTER_PI32 = _F(math.pi), _F(0.5 * math.pi), _F(0.25 * math.pi)
+# A series pole runs in single precision (``_series_block32``) where its
+# rounding's amplification ``kappa = e^{2u} perimeter s_far / area`` (the
+# alternating terms cancel as e^{2u}, the edges' terms as the triangle's
+# size over its area) is at most this times the tolerance: on 214K poles of
+# the near-field configurations float32 erred by at most 2.8 * 6e-8 kappa
+# where kappa < 1000 (and by up to 120 times that beyond), so a margin of 4
+# keeps the rounding a tenth of the tolerance.
+_SERIES32_KAPPA = 0.1 / (4.0 * 6e-8)
+
+
+@_jit
+def _log32_into(x, out, bits, n):
+    """``_log_into`` in single precision (float32 ``x``, ``out``; ``bits``
+    (2, lanes) int32 scratch): NaN unless ``x`` is positive, normal and
+    finite."""
+    xi = x.view(np.int32)
+    e_i, m_i = bits[0], bits[1]
+    m_f = m_i.view(np.float32)
+    for j in range(n):
+        b = xi[j]
+        e_i[j] = ((b >> np.int32(23)) & np.int32(0xFF)) - np.int32(127)
+        m_i[j] = (b & np.int32(0x007FFFFF)) | np.int32(0x3F800000)
+    for j in range(n):
+        e = _F(e_i[j])
+        m = m_f[j]
+        big = m > _SQRT2_32
+        m = _HALF * m if big else m
+        e = e + _ONE if big else e
+        s = (m - _ONE) / (m + _ONE)
+        s2 = s * s
+        p = _F(1.0 / 13.0)
+        for i in range(5, -1, -1):
+            p = p * s2 + _INV_ODD32[i]
+        value = e * _LN2_HI32 + (e * _LN2_LO32 + _TWO * s * p)
+        out[j] = value if (x[j] >= _FLT_MIN and x[j] <= _FLT_MAX) else np.float32(np.nan)
+
+
+@_jit
+def _atan2_32_into(y, x, out, n):
+    """``_atan2_into`` in single precision (float32, ``y > 0``)."""
+    for j in range(n):
+        ax = abs(x[j])
+        steep = ax <= y[j]
+        t = ax / y[j] if steep else y[j] / ax
+        high = t > _TAN_PI8_32
+        t = (t - _ONE) / (t + _ONE) if high else t
+        t = t / (_ONE + math.sqrt(_ONE + t * t))
+        t2 = t * t
+        p = _F(-1.0 / 13.0)
+        for i in range(5, -1, -1):
+            p = p * t2 + _ATAN_SERIES32[i]
+        base = _TWO * t * p + (_QUARTER_PI32 if high else _ZERO)
+        if steep:
+            out[j] = _HALF_PI32 - base if x[j] >= _ZERO else _HALF_PI32 + base
+        else:
+            out[j] = base if x[j] > _ZERO else _PI32 - base
+
+
+@_jit
+def _series_block32(n, R, t1, Lk, h, u, area, tol, max_terms, work, D, bits, value):
+    """``_series_block`` in single precision for ``n`` lanes that all take
+    the series, each in units of its own ``s_far`` (so ``R``, ``t1``, ``Lk``
+    (3, lanes), ``h`` and ``area`` (lanes,) are divided by it and by its
+    square, and the kernel's ``sigma`` is ``u = sigma s_far``): every length
+    is at most 1 and no power of one overflows, whatever the units. Into
+    ``value`` (lanes,) the integral times ``s_far``, NaN where more than
+    ``max_terms`` terms would be needed. ``work`` (29, lanes) and ``D``
+    (max_terms + 2, lanes) float32 and ``bits`` (2, lanes) int32 are
+    scratch. Twice the lanes of double precision per vector instruction,
+    and half the memory the passes cross."""
+    S = work
+    oy, ox, omega, ex, bound, term, N = work[6], work[7], work[8], work[9], work[10], work[11], work[12]
+    q, pa, pb, a2, Sa2, Sb2, tb = work[13], work[14], work[15], work[16], work[17], work[18], work[19]
+    total, p_odd, p_even, coef, h2 = work[20], work[21], work[22], work[23], work[24]
+    q_other, pa_other, pb_other, x_in = work[25], work[26], work[27], work[28]
+    two = bits[0].view(np.float32)
+    for j in range(n):
+        h2[j] = h[j] * h[j]
+    for j in range(n):
+        oy[j] = _TWO * area[j] * h[j]
+    for k in range(3):
+        Sk, Rk, Tk = S[k], R[k], t1[k]
+        for j in range(n):
+            Sk[j] = math.sqrt(Rk[j] * Rk[j] + Tk[j] * Tk[j] + h2[j])
+    S0, S1, S2, L0, L1, L2 = S[0], S[1], S[2], Lk[0], Lk[1], Lk[2]
+    for j in range(n):
+        s0, s1, s2 = S0[j], S1[j], S2[j]
+        d01 = _HALF * (s0 * s0 + s1 * s1 - L0[j] * L0[j])
+        d12 = _HALF * (s1 * s1 + s2 * s2 - L1[j] * L1[j])
+        d20 = _HALF * (s2 * s2 + s0 * s0 - L2[j] * L2[j])
+        ox[j] = s0 * s1 * s2 + d01 * s2 + d12 * s0 + d20 * s1
+    _atan2_32_into(oy, ox, omega, n)
+    for j in range(n):
+        omega[j] *= _TWO
+    b = bits[0]
+    for j in range(n):
+        ex[j], b[j] = _exp_parts(u[j])
+    for j in range(n):
+        ex[j] *= two[j]
+    for k in range(3):
+        Sa, Sb, Rk, Tk, Lkk = S[k], S[(k + 1) % 3], R[k], t1[k], Lk[k]
+        for j in range(n):
+            r2 = Rk[j] * Rk[j] + h2[j]
+            ta, tbj, sa, sb = Tk[j], Tk[j] + Lkk[j], Sa[j], Sb[j]
+            wa = ta + sa if ta >= _ZERO else r2 / (sa - ta)
+            wb = tbj + sb if tbj >= _ZERO else r2 / (sb - tbj)
+            x_in[j] = wb / wa
+        _log32_into(x_in, S[3 + k], bits, n)
+    tol32 = _F(tol)
+    for j in range(n):
+        bound[j] = tol32 * (_ONE + u[j]) * ex[j] * max(omega[j], _TINY) / (area[j] * h[j])
+    for j in range(n):
+        term[j] = _HALF * u[j] * u[j]
+    cap = _F(max_terms + 1)
+    for j in range(n):
+        N[j] = cap
+    for m in range(3, max_terms + 2):
+        step, mf, done = _F((m - 1) / (m * (m - 2))), _F(m), _F(m - 1)
+        left = 0
+        for j in range(n):
+            t = term[j] * u[j] * step
+            term[j] = t
+            met = N[j] == cap and mf >= _TWO * u[j] and _TWO * t <= bound[j]
+            N[j] = done if met else N[j]
+        for j in range(n):
+            left += 1 if N[j] == cap else 0
+        if left == 0:
+            break
+    top = 2
+    for j in range(n):
+        if N[j] < cap:
+            top = max(top, int(N[j]))
+    M = top - 3
+    for i in range(M + 2):
+        Di = D[i]
+        for j in range(n):
+            Di[j] = _ZERO
+    D0, D1 = D[0], D[1]
+    for k in range(3):
+        Sa, Sb, Rk, Tk, Lkk, lg = S[k], S[(k + 1) % 3], R[k], t1[k], Lk[k], S[3 + k]
+        for j in range(n):
+            D0[j] += Rk[j] * lg[j]
+        for j in range(n):
+            D1[j] += Rk[j] * Lkk[j]
+        if M < 1:
+            continue
+        for j in range(n):
+            a2[j] = Rk[j] * Rk[j] + h2[j]
+        for j in range(n):
+            Sa2[j] = Sa[j] * Sa[j]
+        for j in range(n):
+            Sb2[j] = Sb[j] * Sb[j]
+        for j in range(n):
+            tb[j] = Tk[j] + Lkk[j]
+        for j in range(n):
+            q[j], q_other[j] = lg[j], Lkk[j]
+        for j in range(n):
+            pa[j], pa_other[j] = _ONE / Sa[j], _ONE
+        for j in range(n):
+            pb[j], pb_other[j] = _ONE / Sb[j], _ONE
+        for m in range(1, M + 1):
+            qm, pam, pbm = (q, pa, pb) if m % 2 == 1 else (q_other, pa_other, pb_other)
+            mf, inv = _F(m), _F(1.0 / (m + 1))
+            for j in range(n):
+                pam[j] *= Sa2[j]
+            for j in range(n):
+                pbm[j] *= Sb2[j]
+            for j in range(n):
+                qm[j] = (tb[j] * pbm[j] - Tk[j] * pam[j] + mf * a2[j] * qm[j]) * inv
+            Dm = D[m + 1]
+            for j in range(n):
+                Dm[j] += Rk[j] * qm[j]
+    for j in range(n):
+        total[j] = omega[j] / h[j]
+    for j in range(n):
+        p_odd[j] = -total[j]
+    for j in range(n):
+        p_even[j] = _ZERO
+    for j in range(n):
+        coef[j] = _ONE
+    for m in range(1, M + 4):
+        inv = _F(1.0 / m)
+        for j in range(n):
+            coef[j] *= u[j] * inv
+        if m < 2:
+            continue
+        i = m - 3
+        weight, mf = _F((1.0 if m % 2 == 0 else -1.0) * (1 - m) / (i + 2)), _F(m)
+        P = p_even if i % 2 == 0 else p_odd
+        Di = D[i + 1]
+        for j in range(n):
+            P[j] = Di[j] + h2[j] * P[j]
+        for j in range(n):
+            total[j] += weight * coef[j] * P[j] if mf <= N[j] else _ZERO
+    for j in range(n):
+        value[j] = total[j] if N[j] < cap else np.float32(np.nan)
+
+
 @_jit
 def _pole_quadrature(R, t1, Lk, h, inside, rho2, diam, area, sg, zp, tol, growth, decay_cutoff, margin):
     """``form_factor``'s edge quadrature of one pole: the G form (the pole
@@ -1075,7 +1281,12 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     pairs of the 7-point rule cost 1.8x the series' pairs, 0.7 against
     0.4 us). The others take the quadrature, or a point sample for a
     degenerate triangle; a series that fails takes the quadrature. 64
-    pairs a block: 5-13% faster than 32 (the same values)."""
+    pairs a block: 5-13% faster than 32 (the same values). The series
+    poles whose rounding allows it (``_SERIES32_KAPPA``: all of the 32K
+    wobble's at the solver's default) run in single precision
+    (``_series_block32``): its 377K near pairs on one thread took 106
+    against 130 ms, within 2.6e-5 of double precision (0.4% of pairs off
+    by more than 1e-6: a term more or less where a tail meets its bound)."""
     P = _PAIRS
     lanes = 6 * P
     V = np.empty((3, 3))
@@ -1107,6 +1318,13 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     s_lane = np.zeros((6, lanes))
     s_h, s_sg, s_far, s_area, s_use, s_value = s_lane[0], s_lane[1], s_lane[2], s_lane[3], s_lane[4], s_lane[5]
     s_use[:] = 1.0
+    kappa_max = _SERIES32_KAPPA * tol
+    f_decay = np.empty(lanes)
+    f_geo = np.zeros((13, lanes), np.float32)
+    f_R, f_t1, f_L, f_h, f_u, f_area, f_value = f_geo[0:3], f_geo[3:6], f_geo[6:9], f_geo[9], f_geo[10], f_geo[11], \
+        f_geo[12]
+    f_work, f_D = np.zeros((29, lanes), np.float32), np.zeros((series_max_terms + 2, lanes), np.float32)
+    f_bits, f_lane = np.zeros((2, lanes), np.int32), np.empty(lanes, np.int64)
     by_point = np.empty((6, 7 * lanes))
     point_s, point_sg, point_w, point_x, point_ex, point_v = by_point[0], by_point[1], by_point[2], by_point[3], \
         by_point[4], by_point[5]
@@ -1251,11 +1469,29 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                 for q in range(7 * j, 7 * j + 7):
                     total += point_v[q]
                 I[seven_pair[j], seven_pole[j]] = total
-        n_s = 0
+        # The series in single precision where its rounding is small enough
+        # (``_SERIES32_KAPPA``), in double elsewhere.
+        n_s = n_f = 0
+        for j in range(lanes):
+            x_in[j] = 2.0 * lane_sg[j] * lane_far[j]
+        _exp_into(x_in, f_decay, bits, lanes)
         for j in range(lanes):
             if lane_use[j] > 0.0:
-                series_lane[n_s] = j
-                n_s += 1
+                sf, L3 = lane_far[j], lane_L[0, j] + lane_L[1, j] + lane_L[2, j]
+                if L3 * sf <= kappa_max * lane_area[j] * f_decay[j]:
+                    f_lane[n_f] = j
+                    n_f += 1
+                else:
+                    series_lane[n_s] = j
+                    n_s += 1
+        if n_f:
+            for i in range(n_f):
+                j = f_lane[i]
+                inv = 1.0 / lane_far[j]
+                for k in range(3):
+                    f_R[k, i], f_t1[k, i], f_L[k, i] = lane_R[k, j] * inv, lane_t1[k, j] * inv, lane_L[k, j] * inv
+                f_h[i], f_u[i], f_area[i] = lane_h[j] * inv, lane_sg[j] * lane_far[j], lane_area[j] * inv * inv
+            _series_block32(n_f, f_R, f_t1, f_L, f_h, f_u, f_area, tol, series_max_terms, f_work, f_D, f_bits, f_value)
         if 4 * n_s > 3 * lanes:
             _series_block(lanes, lane_use, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol,
                           series_max_terms, work, D_s, x_in, bits, lane_value)  # fmt: skip
@@ -1269,6 +1505,8 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                           x_in, bits, s_value)  # fmt: skip
             for i in range(n_s):
                 lane_value[series_lane[i]] = s_value[i]
+        for i in range(n_f):
+            lane_value[f_lane[i]] = f_value[i] / lane_far[f_lane[i]]
         for p in range(6):
             for ib in range(n_pairs):
                 j = p * P + ib

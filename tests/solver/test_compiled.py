@@ -168,6 +168,80 @@ def test_plain_arithmetic_exponentials_logarithms_and_arctangents():
     compiled._atan2_into(b, a, out, n)
     np.testing.assert_allclose(out, np.arctan2(b, a), rtol=5e-16)
 
+    # Single precision, as the series form's float32 lanes use them.
+    y32 = np.exp(rng.uniform(-80.0, 80.0, n)).astype(np.float32)
+    y32 = np.concatenate([y32, np.float32([1.0, 0.0, -1.0, np.inf, np.nan, 1e-40])])
+    k = y32.size
+    out32, bits32 = np.empty(k, np.float32), np.empty((2, k), np.int32)
+    compiled._log32_into(y32, out32, bits32, k)
+    good = np.isfinite(y32) & (y32 >= np.finfo(np.float32).tiny)
+    np.testing.assert_allclose(out32[good], np.log(y32[good].astype(np.float64)), rtol=3e-7, atol=2e-7)
+    assert np.all(np.isnan(out32[~good]))
+    b32 = np.exp(rng.uniform(-30.0, 30.0, n)).astype(np.float32)
+    a32 = (rng.standard_normal(n) * np.exp(rng.uniform(-30.0, 30.0, n))).astype(np.float32)
+    a32[:4] = [0.0, -0.0, b32[2], -b32[3]]
+    out32 = np.empty(n, np.float32)
+    compiled._atan2_32_into(b32, a32, out32, n)
+    np.testing.assert_allclose(out32, np.arctan2(b32.astype(np.float64), a32.astype(np.float64)), rtol=3e-7)
+
+
+def _series_lanes(rng, m, material):
+    """The series form's inputs for the six poles of ``m`` near-field
+    configurations (``configs.near_field``), as ``compiled.form_factor``
+    lays them out: per edge the pole's signed distance to the edge's line
+    ``R`` and its first vertex's place along it ``t1``, the edge lengths, the
+    height (at least half the pole's depth), ``sigma``, the farthest vertex's
+    distance and the area."""
+    tri, x, N = near_field(rng, m)
+    V, E = tri, np.roll(tri, -1, axis=1) - tri
+    L = np.linalg.norm(E, axis=2)
+    u = E / L[..., None]
+    c = np.cross(E[:, 0], V[:, 2] - V[:, 0])
+    area = 0.5 * np.linalg.norm(c, axis=1)
+    c /= 2.0 * area[:, None]
+    m_in = np.cross(c[:, None, :], u)
+    out = []
+    for z, offset, sigma in zip([*material.z_r, *material.z_v], [*-material.z_r, *material.z_v],
+                                [*material.sigma_tr] * 2, strict=True):  # fmt: skip
+        P = x + offset * N
+        R = np.einsum("mkc,mkc->km", m_in, P[:, None, :] - V)
+        t1 = np.einsum("mkc,mkc->km", u, V - P[:, None, :])
+        h = np.maximum(np.abs(np.einsum("mc,mc->m", c, P - V[:, 0])), 0.5 * z)
+        far = np.sqrt((np.linalg.norm(V - P[:, None], axis=2) ** 2).max(axis=1))
+        out.append((R, t1, L.T, h, np.full(m, sigma), far, area))
+    R, t1, L, h, sigma, far, area = (np.concatenate(a, axis=-1) for a in zip(*out, strict=True))
+    keep = (sigma * far <= 8.0) & (area > 1e-12 * L.max(axis=0) ** 2)
+    return [np.ascontiguousarray(a[..., keep]) for a in (R, t1, L, h, sigma, far, area)]
+
+
+@pytest.mark.parametrize("tol", [1e-4, 1e-3])
+def test_single_precision_series_where_its_rounding_allows(tol):
+    """The series form's float32 lanes against its float64 ones, on the
+    poles that ``compiled.form_factor`` gives to float32 (rounding bound
+    ``_SERIES32_KAPPA``): within a tenth of the tolerance. Of these poles
+    (triangles from 1 um to 10 m) 44% qualify at 1e-3 and 11% at 1e-4 (all
+    of the 32K wobble's near links at 1e-3); and the bound is not vacuous:
+    among the poles it refuses, float32 errs by more than the tolerance."""
+    R, t1, L, h, sigma, far, area = _series_lanes(np.random.default_rng(11), 20000, MARBLE)
+    n, T = h.size, 30
+    v64 = np.empty(n)
+    compiled._series_block(n, np.ones(n), R, t1, L, h, sigma, far, area, tol, T, np.empty((28, n)),
+                           np.empty((T + 2, n)), np.empty(n), np.empty((2, n), np.int64), v64)  # fmt: skip
+    f = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+    v32 = np.empty(n, np.float32)
+    compiled._series_block32(n, f(R / far), f(t1 / far), f(L / far), f(h / far), f(sigma * far), f(area / far**2),
+                             tol, T, np.zeros((29, n), np.float32), np.zeros((T + 2, n), np.float32),
+                             np.zeros((2, n), np.int32), v32)  # fmt: skip
+    v32 = v32 / far
+    both = np.isfinite(v64) & np.isfinite(v32)
+    assert both.mean() > 0.95
+    kappa = np.exp(2.0 * sigma * far) * L.sum(axis=0) * far / area
+    single = both & (kappa <= compiled._SERIES32_KAPPA * tol)
+    err = np.abs(v32[both] / v64[both] - 1.0)
+    assert single.mean() > (0.3 if tol == 1e-3 else 0.05)
+    assert err[single[both]].max() <= 0.1 * tol
+    assert err[~single[both]].max() > tol
+
 
 @pytest.mark.parametrize("c", [1, 7])
 def test_gather_matches(monkeypatch, c):
