@@ -331,9 +331,16 @@ def changed_links(bad_e, bad_r, cubature, cuts, head=None):
     begin among the tested links) being the 7-point ones; only among
     ``head`` (k,) bool if given."""
     if compiled.ENABLED:
-        out = np.empty(bad_e.shape[0], np.int64)
-        n = compiled.changed_links(bad_e, bad_r, cubature, cuts, np.zeros(0, bool) if head is None else head, out)
-        return out[:n]
+        # In pieces on all cores, each into its own part of ``out``.
+        k = bad_e.shape[0]
+        out, found = np.empty(k, np.int64), {}
+        head = np.zeros(0, bool) if head is None else head
+
+        def part(lo, hi):
+            found[lo] = compiled.changed_links(bad_e, bad_r, cubature, cuts, head, lo, hi, out)
+
+        compiled.parallel_map(part, k, compiled.piece_size(k, 1 << 20))
+        return np.concatenate([out[lo : lo + n] for lo, n in sorted(found.items())] or [out[:0]])
     in_cubature = np.zeros(bad_e.shape[0], dtype=bool)
     in_cubature[cuts[1] : cuts[2]] = in_cubature[cuts[3] : cuts[4]] = True
     same = (bad_e <= 1.0) & (bad_r <= 1.0) & (cubature == in_cubature)

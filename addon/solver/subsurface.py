@@ -341,7 +341,7 @@ class SubsurfaceSolver:
                 for p, i in zip(parts, sample, strict=True)
             )
             if hits > 0.6 * sum(i.size for i in sample):
-                return self._relink_scored(parts, [np.where(p.dead, 0.0, 2.0 * limit) for p in parts], E_node)
+                return self._relink_scored(parts, None, E_node)
         bodies, rows = self._bodies(parts) if self._moved else (None, 0)
         decided = []
         score = [self._staleness(p, (*motion, bodies), limit, decided=decided) for p in parts]
@@ -363,11 +363,15 @@ class SubsurfaceSolver:
 
     def _relink_scored(self, parts, score, E_node):
         """``_relink`` once each link of ``parts`` has its staleness
-        ``score`` (k,); keeps the scores when links are left deferred, for
-        the solves that settle them (no motion in between: same scores)."""
+        ``score`` (k,), or with ``score`` None (no budget) every live link
+        stale; keeps the scores when links are left deferred, for the solves
+        that settle them (no motion in between: same scores)."""
         history = self._history
         limit = self._stale_limit
-        stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
+        if score is None:
+            stale = [~p.dead for p in parts]
+        else:
+            stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
         n_stale = sum(int(np.count_nonzero(m)) for m in stale)
         # Without a budget every stale link is recomputed, deferred ones included.
         self._deferred = 0

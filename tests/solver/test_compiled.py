@@ -101,16 +101,19 @@ def test_far_coefficients_match(monkeypatch, scene):
 
 def test_changed_links_match(monkeypatch):
     """The tested links the oracle rejects or gives the other emitter rule,
-    among all or among ``head``: the numpy code's, and by hand."""
+    among all or among ``head``: the numpy code's, and by hand; enough
+    links for the compiled pass to run in pieces, whose edges cut runs."""
+    monkeypatch.setattr(compiled, "THREADS", 2)
     rng = np.random.default_rng(4)
-    k = 5000
+    k = 2_500_000
     bad_e, bad_r = (rng.random(k).astype(np.float32) * 1.3 for _ in range(2))
     bad_e[::97] = np.inf
     cubature = rng.random(k) < 0.3
-    cuts = np.array([0, 1000, 1800, 3000, 4100, k])
+    cuts = np.array([0, 500_000, 900_000, 1_500_000, 2_050_000, k])
     head = rng.random(k) < 0.7
     in_cubature = np.zeros(k, bool)
-    in_cubature[1000:1800] = in_cubature[3000:4100] = True
+    in_cubature[cuts[1] : cuts[2]] = in_cubature[cuts[3] : cuts[4]] = True
+    assert compiled.piece_size(k, 1 << 20) < k
     expect = ~((bad_e <= 1) & (bad_r <= 1) & (cubature == in_cubature))
     for h in (None, head):
         a, b = both(monkeypatch, lk.changed_links, bad_e, bad_r, cubature, cuts, h)
