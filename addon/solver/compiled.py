@@ -1258,6 +1258,97 @@ def _pole_quadrature(R, t1, Lk, h, inside, rho2, diam, area, sg, zp, tol, growth
     return -zp * math.exp(-sg * s_near) * total
 
 
+@_jit
+def _pair_setup(n, first, tri_index, point_index, points, normals, triangles, degenerate_ratio, raw, work, pair):
+    """``form_factor``'s per-pair geometry for the ``n`` pairs of a block
+    from ``first`` into ``pair`` (23, _PAIRS) (rows as there): the inputs
+    copied into ``raw`` (15, _PAIRS) (receiver, normal, corners), then each
+    quantity one loop over the pairs, which vectorises (``work`` (17,
+    _PAIRS) scratch). The same arithmetic in the same order as one pair at
+    a time (the same values): on the 32K wobble's 377K near pairs on one
+    thread, the whole kernel 85 against 98 ms."""
+    for ib in range(n):
+        t, o = tri_index[first + ib], point_index[first + ib]
+        for j in range(3):
+            raw[j, ib] = points[o, j]
+        for j in range(3):
+            raw[3 + j, ib] = normals[o, j]
+        for k in range(3):
+            for j in range(3):
+                raw[6 + 3 * k + j, ib] = triangles[t, k, j]
+    x0, x1, x2, M0, M1, M2 = raw[0], raw[1], raw[2], raw[3], raw[4], raw[5]
+    length, area2, c0, c1, c2 = work[0], work[1], work[2], work[3], work[4]
+    p_L, p_diam, p_area, p_deg = pair[12:15], pair[17], pair[18], pair[19]
+    N0, N1, N2 = pair[20], pair[21], pair[22]
+    for ib in range(n):
+        length[ib] = math.sqrt(M0[ib] * M0[ib] + M1[ib] * M1[ib] + M2[ib] * M2[ib])
+    for ib in range(n):
+        N0[ib] = M0[ib] / length[ib] if length[ib] > 0.5 else 0.0
+    for ib in range(n):
+        N1[ib] = M1[ib] / length[ib] if length[ib] > 0.5 else 0.0
+    for ib in range(n):
+        N2[ib] = M2[ib] / length[ib] if length[ib] > 0.5 else 1.0
+    E = work[5:14]
+    for k in range(3):
+        for j in range(3):
+            Ekj, Va, Vb = E[3 * k + j], raw[6 + 3 * ((k + 1) % 3) + j], raw[6 + 3 * k + j]
+            for ib in range(n):
+                Ekj[ib] = Va[ib] - Vb[ib]
+        Lk, e0, e1, e2 = p_L[k], E[3 * k], E[3 * k + 1], E[3 * k + 2]
+        for ib in range(n):
+            Lk[ib] = math.sqrt(e0[ib] * e0[ib] + e1[ib] * e1[ib] + e2[ib] * e2[ib])
+    a0, a1, a2 = E[0], E[1], E[2]
+    V00, V01, V02, V20, V21, V22 = raw[6], raw[7], raw[8], raw[12], raw[13], raw[14]
+    for ib in range(n):
+        c0[ib] = a1[ib] * (V22[ib] - V02[ib]) - a2[ib] * (V21[ib] - V01[ib])
+    for ib in range(n):
+        c1[ib] = a2[ib] * (V20[ib] - V00[ib]) - a0[ib] * (V22[ib] - V02[ib])
+    for ib in range(n):
+        c2[ib] = a0[ib] * (V21[ib] - V01[ib]) - a1[ib] * (V20[ib] - V00[ib])
+    for ib in range(n):
+        area2[ib] = math.sqrt(c0[ib] * c0[ib] + c1[ib] * c1[ib] + c2[ib] * c2[ib])
+    L0, L1, L2 = p_L[0], p_L[1], p_L[2]
+    for ib in range(n):
+        p_diam[ib] = max(L0[ib], L1[ib], L2[ib])
+    for ib in range(n):
+        p_area[ib] = 0.5 * area2[ib]
+    for ib in range(n):
+        d = p_diam[ib]
+        p_deg[ib] = 1.0 if (area2[ib] <= degenerate_ratio * d * d or d == 0.0) else 0.0
+    for c in (c0, c1, c2):
+        for ib in range(n):
+            c[ib] = c[ib] / area2[ib] if p_deg[ib] == 0.0 else c[ib]
+    u0, u1, u2, inv = work[14], work[15], work[16], work[0]
+    for k in range(3):
+        Lk = p_L[k]
+        for ib in range(n):
+            inv[ib] = 1.0 / Lk[ib] if Lk[ib] > 0 else 1.0
+        for u_j, e_j in ((u0, E[3 * k]), (u1, E[3 * k + 1]), (u2, E[3 * k + 2])):
+            for ib in range(n):
+                u_j[ib] = e_j[ib] * inv[ib]
+        W0, W1, W2 = raw[6 + 3 * k], raw[7 + 3 * k], raw[8 + 3 * k]
+        R0, RN, T0, TN = pair[k], pair[3 + k], pair[6 + k], pair[9 + k]
+        for ib in range(n):
+            m0 = c1[ib] * u2[ib] - c2[ib] * u1[ib]
+            m1 = c2[ib] * u0[ib] - c0[ib] * u2[ib]
+            m2 = c0[ib] * u1[ib] - c1[ib] * u0[ib]
+            R0[ib] = -(m0 * (W0[ib] - x0[ib]) + m1 * (W1[ib] - x1[ib]) + m2 * (W2[ib] - x2[ib]))
+        for ib in range(n):
+            m0 = c1[ib] * u2[ib] - c2[ib] * u1[ib]
+            m1 = c2[ib] * u0[ib] - c0[ib] * u2[ib]
+            m2 = c0[ib] * u1[ib] - c1[ib] * u0[ib]
+            RN[ib] = m0 * N0[ib] + m1 * N1[ib] + m2 * N2[ib]
+        for ib in range(n):
+            T0[ib] = u0[ib] * (W0[ib] - x0[ib]) + u1[ib] * (W1[ib] - x1[ib]) + u2[ib] * (W2[ib] - x2[ib])
+        for ib in range(n):
+            TN[ib] = -(u0[ib] * N0[ib] + u1[ib] * N1[ib] + u2[ib] * N2[ib])
+    H0, HN = pair[15], pair[16]
+    for ib in range(n):
+        H0[ib] = -(c0[ib] * (V00[ib] - x0[ib]) + c1[ib] * (V01[ib] - x1[ib]) + c2[ib] * (V02[ib] - x2[ib]))
+    for ib in range(n):
+        HN[ib] = c0[ib] * N0[ib] + c1[ib] * N1[ib] + c2[ib] * N2[ib]
+
+
 # fmt: off
 @_jit
 def form_factor(triangles, tri_index, points, point_index, normals, offset, z, sigma, scale, tol, clearance,
@@ -1289,11 +1380,7 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     by more than 1e-6: a term more or less where a tail meets its bound)."""
     P = _PAIRS
     lanes = 6 * P
-    V = np.empty((3, 3))
-    E = np.empty((3, 3))
-    u = np.empty((3, 3))
-    m_in = np.empty((3, 3))
-    Lk = np.empty(3)
+    raw, setup_work = np.empty((15, P)), np.empty((17, P))
     # Per pair: the edges' offsets and directions against the receiver's
     # centroid and normal (R0, RN, T0, TN), the plane's (H0, HN), the edges'
     # lengths, diameter, area, whether degenerate (1.0), and the normal.
@@ -1334,48 +1421,8 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     k_pairs = tri_index.shape[0]
     for first in range(0, k_pairs, P):
         n_pairs = min(P, k_pairs - first)
-        for ib in range(n_pairs):
-            i = first + ib
-            t, o = tri_index[i], point_index[i]
-            x0, x1, x2 = points[o, 0], points[o, 1], points[o, 2]
-            N0, N1, N2 = normals[o, 0], normals[o, 1], normals[o, 2]
-            length = math.sqrt(N0 * N0 + N1 * N1 + N2 * N2)
-            if length > 0.5:
-                N0, N1, N2 = N0 / length, N1 / length, N2 / length
-            else:
-                N0, N1, N2 = 0.0, 0.0, 1.0
-            p_N[0, ib], p_N[1, ib], p_N[2, ib] = N0, N1, N2
-            for k in range(3):
-                for j in range(3):
-                    V[k, j] = triangles[t, k, j]
-            for k in range(3):
-                for j in range(3):
-                    E[k, j] = V[(k + 1) % 3, j] - V[k, j]
-                Lk[k] = math.sqrt(E[k, 0] ** 2 + E[k, 1] ** 2 + E[k, 2] ** 2)
-            a0, a1, a2 = E[0, 0], E[0, 1], E[0, 2]
-            b0, b1, b2 = V[2, 0] - V[0, 0], V[2, 1] - V[0, 1], V[2, 2] - V[0, 2]
-            c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
-            area2 = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-            diam = max(Lk[0], Lk[1], Lk[2])
-            deg = area2 <= degenerate_ratio * diam * diam or diam == 0.0
-            p_diam[ib], p_area[ib], p_deg[ib] = diam, 0.5 * area2, 1.0 if deg else 0.0
-            if not deg:
-                c0, c1, c2 = c0 / area2, c1 / area2, c2 / area2
-            for k in range(3):
-                inv = 1.0 / Lk[k] if Lk[k] > 0 else 1.0
-                for j in range(3):
-                    u[k, j] = E[k, j] * inv
-                m_in[k, 0] = c1 * u[k, 2] - c2 * u[k, 1]
-                m_in[k, 1] = c2 * u[k, 0] - c0 * u[k, 2]
-                m_in[k, 2] = c0 * u[k, 1] - c1 * u[k, 0]
-                w0, w1, w2 = V[k, 0] - x0, V[k, 1] - x1, V[k, 2] - x2
-                p_R0[k, ib] = -(m_in[k, 0] * w0 + m_in[k, 1] * w1 + m_in[k, 2] * w2)
-                p_RN[k, ib] = m_in[k, 0] * N0 + m_in[k, 1] * N1 + m_in[k, 2] * N2
-                p_T0[k, ib] = u[k, 0] * w0 + u[k, 1] * w1 + u[k, 2] * w2
-                p_TN[k, ib] = -(u[k, 0] * N0 + u[k, 1] * N1 + u[k, 2] * N2)
-                p_L[k, ib] = Lk[k]
-            p_H0[ib] = -(c0 * (V[0, 0] - x0) + c1 * (V[0, 1] - x1) + c2 * (V[0, 2] - x2))
-            p_HN[ib] = c0 * N0 + c1 * N1 + c2 * N2
+        _pair_setup(n_pairs, first, tri_index, point_index, points, normals, triangles, degenerate_ratio, raw,
+                    setup_work, pair)  # fmt: skip
         for p in range(6):
             c, sg, floor_h = offset[p], sigma[p], clearance * z[p]
             lo, hi = p * P, p * P + n_pairs
