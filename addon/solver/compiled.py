@@ -1077,7 +1077,10 @@ def _series_block32(n, R, t1, Lk, h, u, area, tol, max_terms, work, D, bits, val
     ``max_terms`` terms would be needed. ``work`` (29, lanes) and ``D``
     (max_terms + 2, lanes) float32 and ``bits`` (2, lanes) int32 are
     scratch. Twice the lanes of double precision per vector instruction,
-    and half the memory the passes cross."""
+    and half the memory the passes cross. It repeats ``_series_block``
+    step for step on purpose: numba types literals and Python numbers as
+    double, so one body for both would do the float32 lanes' arithmetic in
+    double (as ``link_badness`` found: 15% more time)."""
     S = work
     oy, ox, omega, ex, bound, term, N = work[6], work[7], work[8], work[9], work[10], work[11], work[12]
     q, pa, pb, a2, Sa2, Sb2, tb = work[13], work[14], work[15], work[16], work[17], work[18], work[19]
