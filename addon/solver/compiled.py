@@ -1014,7 +1014,8 @@ _PI32, _HALF_PI32, _QUARTER_PI32 = _F(math.pi), _F(0.5 * math.pi), _F(0.25 * mat
 # size over its area) is at most this times the tolerance: on 214K poles of
 # the near-field configurations float32 erred by at most 2.8 * 6e-8 kappa
 # where kappa < 1000 (and by up to 120 times that beyond), so a margin of 4
-# keeps the rounding a tenth of the tolerance.
+# keeps the rounding a tenth of the tolerance. The kernel bounds e^{2u} by
+# (1 - u/4)^-8 (at most 7% more at u = 0.5, and no exponential to take).
 _SERIES32_KAPPA = 0.1 / (4.0 * 6e-8)
 
 
@@ -1523,8 +1524,11 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
         # (``_SERIES32_KAPPA``), in double elsewhere.
         n_s = n_f = 0
         for j in range(lanes):
-            x_in[j] = 2.0 * lane_sg[j] * lane_far[j]
-        _exp_into(x_in, f_decay, bits, lanes)
+            # (1 - x/8)^8 <= e^{-x}: kappa bounded from above, cheaply.
+            y = max(1.0 - 0.25 * lane_sg[j] * lane_far[j], 0.0)
+            y *= y
+            y *= y
+            f_decay[j] = y * y
         for j in range(lanes):
             if lane_use[j] > 0.0:
                 sf, L3 = lane_far[j], lane_L[0, j] + lane_L[1, j] + lane_L[2, j]

@@ -222,7 +222,7 @@ def test_single_precision_series_where_its_rounding_allows(tol):
     """The series form's float32 lanes against its float64 ones, on the
     poles that ``compiled.form_factor`` gives to float32 (rounding bound
     ``_SERIES32_KAPPA``): within a tenth of the tolerance. Of these poles
-    (triangles from 1 um to 10 m) 44% qualify at 1e-3 and 11% at 1e-4 (all
+    (triangles from 1 um to 10 m) 42% qualify at 1e-3 and 11% at 1e-4 (all
     of the 32K wobble's near links at 1e-3); and the bound is not vacuous:
     among the poles it refuses, float32 errs by more than the tolerance."""
     R, t1, L, h, sigma, far, area = _series_lanes(np.random.default_rng(11), 20000, MARBLE)
@@ -238,8 +238,9 @@ def test_single_precision_series_where_its_rounding_allows(tol):
     v32 = v32 / far
     both = np.isfinite(v64) & np.isfinite(v32)
     assert both.mean() > 0.95
-    kappa = np.exp(2.0 * sigma * far) * L.sum(axis=0) * far / area
-    single = both & (kappa <= compiled._SERIES32_KAPPA * tol)
+    # As the kernel bounds it: e^{2u} <= (1 - u/4)^-8 for u < 4.
+    decay = np.maximum(1.0 - 0.25 * sigma * far, 0.0) ** 8
+    single = both & (L.sum(axis=0) * far <= compiled._SERIES32_KAPPA * tol * area * decay)
     err = np.abs(v32[both] / v64[both] - 1.0)
     assert single.mean() > (0.3 if tol == 1e-3 else 0.05)
     assert err[single[both]].max() <= 0.1 * tol
