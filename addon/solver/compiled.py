@@ -1000,13 +1000,10 @@ def _series_block(n, use, R, t1, Lk, h, sigma, s_far, area, tol, max_terms, work
         value[j] = total[j] if N[j] <= max_terms else np.nan
 
 
-# Single-precision counterparts of the series form's arithmetic: Cephes'
-# split of ln 2, and the series' lengths for float32's 6e-8.
-_LN2_HI32, _LN2_LO32 = _F(0.693359375), _F(-2.12194440e-4)
-_SQRT2_32, _TAN_PI8_32, _FLT_MIN, _FLT_MAX = _F(math.sqrt(2.0)), _F(math.sqrt(2.0) - 1.0), _F(1.17549435e-38), \
-    _F(3.4028235e38)
-_INV_ODD32 = np.array([1.0 / (2 * i + 1) for i in range(6)], np.float32)
-_ATAN_SERIES32 = np.array([(-1.0) ** i / (2 * i + 1) for i in range(6)], np.float32)
+# Single-precision counterparts of the series form's arithmetic (ln 2 split
+# as ``_exp_parts``'): the series cut to float32's 6e-8.
+_SQRT2_32, _TAN_PI8_32, _FLT_MIN, _FLT_MAX = _F(_SQRT2), _F(_TAN_PI8), _F(1.17549435e-38), _F(3.4028235e38)
+_INV_ODD32, _ATAN_SERIES32 = _INV_ODD[:6].astype(np.float32), _ATAN_SERIES[:6].astype(np.float32)
 _PI32, _HALF_PI32, _QUARTER_PI32 = _F(math.pi), _F(0.5 * math.pi), _F(0.25 * math.pi)
 # A series pole runs in single precision (``_series_block32``) where its
 # rounding's amplification ``kappa = e^{2u} perimeter s_far / area`` (the
@@ -1042,7 +1039,7 @@ def _log32_into(x, out, bits, n):
         p = _F(1.0 / 13.0)
         for i in range(5, -1, -1):
             p = p * s2 + _INV_ODD32[i]
-        value = e * _LN2_HI32 + (e * _LN2_LO32 + _TWO * s * p)
+        value = e * _LN2_HI + (e * _LN2_LO + _TWO * s * p)
         out[j] = value if (x[j] >= _FLT_MIN and x[j] <= _FLT_MAX) else np.float32(np.nan)
 
 
@@ -1410,7 +1407,8 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
     s_h, s_sg, s_far, s_area, s_use, s_value = s_lane[0], s_lane[1], s_lane[2], s_lane[3], s_lane[4], s_lane[5]
     s_use[:] = 1.0
     kappa_max = _SERIES32_KAPPA * tol
-    f_decay = np.empty(lanes)
+    # Per lane: the bound's decay, and the series lanes left to double precision.
+    f_decay, d_use = np.empty(lanes), np.zeros(lanes)
     f_geo = np.zeros((13, lanes), np.float32)
     f_R, f_t1, f_L, f_h, f_u, f_area, f_value = f_geo[0:3], f_geo[3:6], f_geo[6:9], f_geo[9], f_geo[10], f_geo[11], \
         f_geo[12]
@@ -1530,12 +1528,14 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
             y *= y
             f_decay[j] = y * y
         for j in range(lanes):
+            d_use[j] = 0.0
             if lane_use[j] > 0.0:
                 sf, L3 = lane_far[j], lane_L[0, j] + lane_L[1, j] + lane_L[2, j]
                 if L3 * sf <= kappa_max * lane_area[j] * f_decay[j]:
                     f_lane[n_f] = j
                     n_f += 1
                 else:
+                    d_use[j] = 1.0
                     series_lane[n_s] = j
                     n_s += 1
         if n_f:
@@ -1547,7 +1547,7 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
                 f_h[i], f_u[i], f_area[i] = lane_h[j] * inv, lane_sg[j] * lane_far[j], lane_area[j] * inv * inv
             _series_block32(n_f, f_R, f_t1, f_L, f_h, f_u, f_area, tol, series_max_terms, f_work, f_D, f_bits, f_value)
         if 4 * n_s > 3 * lanes:
-            _series_block(lanes, lane_use, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol,
+            _series_block(lanes, d_use, lane_R, lane_t1, lane_L, lane_h, lane_sg, lane_far, lane_area, tol,
                           series_max_terms, work, D_s, x_in, bits, lane_value)  # fmt: skip
         elif n_s:
             for i in range(n_s):
