@@ -130,12 +130,27 @@ def parallel_map(func, n, chunk=None):
         raise errors[0]
 
 
-def _jit(fn):
+def _jit(fn, contract=True):
     """numba's ``njit``, cached on disk and releasing the GIL; ``fn`` itself
-    without numba (then unused)."""
+    without numba (then unused).
+
+    With ``contract``, a product and a sum may be fused into one FMA
+    instruction, rounded once: one instruction for two, and no less accurate
+    (the 32K wobble's frame 5% faster, its far coefficients 12%, B within
+    2.6e-5 of its peak of the unfused kernels'; docs/design.md, "Compiled
+    kernels"). No other reordering: each kernel still computes what its
+    numpy counterpart does in its order."""
     if numba is None:
         return fn
-    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    flags = {"fastmath": {"contract"}} if contract else {}
+    return numba.njit(cache=True, nogil=True, error_model="numpy", **flags)(fn)
+
+
+def _jit_exact(fn):
+    """``_jit`` without contraction: each operation rounded as numpy rounds
+    it, for the lights' kernels, which cost little and match the numpy code
+    to rounding (``test_face_irradiance_matches``)."""
+    return _jit(fn, contract=False)
 
 
 @_jit
@@ -1832,11 +1847,12 @@ def changed_links(bad_e, bad_r, cubature, cuts, head, lo, hi, out):
 
 
 @_jit
-def motion(now, then, rows, z_v, out):
-    """``links.History.motion`` into ``out`` (rows, n): ``now`` (7, n) node
-    components, ``then`` (7, capacity, n) the history's."""
+def motion(now, then, rows, z_v, out, first, last):
+    """``links.History.motion`` of nodes [first, last) into ``out`` (rows,
+    n): ``now`` (7, n) node components, ``then`` (7, capacity, n) the
+    history's."""
     for h in range(rows):
-        for i in range(now.shape[1]):
+        for i in range(first, last):
             shift = math.sqrt((now[0, i] - then[0, h, i]) ** 2 + (now[1, i] - then[1, h, i]) ** 2
                               + (now[2, i] - then[2, h, i]) ** 2)  # fmt: skip
             turn = math.sqrt((now[3, i] - then[3, h, i]) ** 2 + (now[4, i] - then[4, h, i]) ** 2
@@ -2124,7 +2140,7 @@ def node_geometry(sums, leaf, leaf_lo, leaf_hi, first, last, area, centroid, nor
             spread[n] = math.sqrt(turn2)
 
 
-@_jit
+@_jit_exact
 def face_frames(v, faces, degenerate_area, centroid, normal, live, first, last):
     """``irradiance._face_frames`` for triangles [first, last) over vertices
     ``v``: centroids and unit normals (F, 3), and whether each has a usable
@@ -2143,7 +2159,7 @@ def face_frames(v, faces, degenerate_area, centroid, normal, live, first, last):
             centroid[t, k] = (v[a, k] + v[b, k] + v[c, k]) / 3.0
 
 
-@_jit
+@_jit_exact
 def _transmittance(eta, cos_theta):
     """``fresnel.F_t`` for one cosine; 1 when ``eta`` is 0 (no boundary)."""
     if eta == 0.0:
@@ -2157,7 +2173,7 @@ def _transmittance(eta, cos_theta):
 
 
 # fmt: off
-@_jit
+@_jit_exact
 def point_scale(points, normals, position, radius2, soft, spot, direction, cos_half, width, eta, out, first,
                 last):
 # fmt: on
@@ -2182,7 +2198,7 @@ def point_scale(points, normals, position, radius2, soft, spot, direction, cos_h
         out[i] = scale * _transmittance(eta, cos_theta) if scale > 0.0 else 0.0
 
 
-@_jit
+@_jit_exact
 def light_sum(scales, colors, out, first, last):
     """``irradiance.face_irradiance``'s E for faces [first, last): ``out``
     (m, 3) the sum over lights of ``scales`` (L, m) times ``colors`` (L, 3)
@@ -2197,7 +2213,7 @@ def light_sum(scales, colors, out, first, last):
         out[i, 0], out[i, 1], out[i, 2] = r, g, b
 
 
-@_jit
+@_jit_exact
 def rasterize_depth(x, y, q, faces, res, perspective, buf, first, last):
     """``irradiance._rasterize_depth`` of triangles [first, last) into
     ``buf`` (res * res,) float32, +inf where nothing covers: per triangle,
@@ -2244,7 +2260,7 @@ def rasterize_depth(x, y, q, faces, res, perspective, buf, first, last):
     return buf
 
 
-@_jit
+@_jit_exact
 def project_perspective(vertices, eye, R, tan_half, near, res, x, y, q, behind, first, last):
     """``irradiance._perspective_visibility``'s projection of vertices
     [first, last) into a map looking from ``eye`` (3,) along ``R[2]`` (rows
@@ -2267,7 +2283,7 @@ def project_perspective(vertices, eye, R, tan_half, near, res, x, y, q, behind, 
 
 
 # fmt: off
-@_jit
+@_jit_exact
 def shadow_visibility(points, normals, R, perspective, tan_half, origin, texel, near, depth, res, normal_offset,
                       depth_bias, pcf, max_slope, out, first, last):
 # fmt: on

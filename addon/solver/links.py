@@ -805,7 +805,16 @@ class History:
         count = np.zeros(256, dtype=np.int64)
         for p in parts:
             if compiled.ENABLED:
-                compiled.epoch_count(p.epoch, p.dead, count)
+                # In pieces on all cores, each into its own histogram.
+                k = p.epoch.shape[0]
+                size = compiled.piece_size(k, 1 << 20)
+                counts = np.zeros((-(-k // size) if k else 0, 256), dtype=np.int64)
+
+                def part(lo, hi, p=p, size=size, counts=counts):
+                    compiled.epoch_count(p.epoch[lo:hi], p.dead[lo:hi], counts[lo // size])
+
+                compiled.parallel_map(part, k, size)
+                count += counts.sum(axis=0)
             else:
                 count += np.bincount(p.epoch[~p.dead], minlength=256)
         return count[: self.rows]
@@ -868,8 +877,10 @@ class History:
         """How far each node has moved since each row (rows, n), mm: centroid
         shift, radius change, and the poles' shift from its normal's turn."""
         if compiled.ENABLED:
-            out = np.empty((self.rows, geom.centroid.shape[0]))
-            compiled.motion(components(geom), self.data, self.rows, float(material.z_v.max()), out)
+            now, n = components(geom), geom.centroid.shape[0]
+            out = np.empty((self.rows, n))
+            args = (now, self.data, self.rows, float(material.z_v.max()), out)
+            compiled.parallel_map(lambda lo, hi: compiled.motion(*args, lo, hi), n)
             return out
         d = components(geom)[:, None, :] - self.data[:, : self.rows]
         return (

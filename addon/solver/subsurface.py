@@ -215,20 +215,21 @@ class SubsurfaceSolver:
     # -- links -----------------------------------------------------------------
 
     def _coefficients(self, links, redo=None):
-        """Fill in the coefficients of ``links`` (all, or the live links where
-        ``redo`` (k,) is set); returns the seconds spent on far and on near
-        links."""
+        """Fill in the coefficients of ``links``' live links (all, or those
+        of the sorted indices ``redo``); returns the seconds spent on far and
+        on near links."""
         seconds = [0.0, 0.0]
         kc = int(links.bounds[2])
+        cuts = None if redo is None else np.searchsorted(redo, links.bounds)
         for run in range(len(lk.RUNS)):
             lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
             # A run whose live links are all redone (``redo`` holds live
             # links only) is computed whole, in place, its dead links zeroed
-            # again (by the far kernels, or after); the others' indices are
-            # found (a whole-mesh deformation's took 9 ms a solve at 32K).
-            n_dead = 0 if redo is None else np.count_nonzero(links.dead[lo:hi])
-            whole = redo is None or np.count_nonzero(redo[lo:hi]) == hi - lo - n_dead
-            idx = slice(lo, hi) if whole else lo + np.flatnonzero(redo[lo:hi])
+            # again (by the far kernels, or after); the others' through
+            # their indices.
+            n_dead = np.count_nonzero(links.dead[lo:hi])
+            whole = redo is None or cuts[run + 1] - cuts[run] == hi - lo - n_dead
+            idx = slice(lo, hi) if whole else redo[cuts[run] : cuts[run + 1]]
             r, e = links.recv[idx], links.emit[idx]
             if r.size == 0:
                 continue
@@ -523,17 +524,17 @@ class SubsurfaceSolver:
         new.epoch[:] = now
         t_refine = time.perf_counter() - t0
         seconds = [0.0, 0.0]
-        for p, redo in [*zip(parts, stale, strict=True), (new, None)]:
-            seconds = np.add(seconds, self._coefficients(p, redo))
-            if redo is not None:
-                # All at once when every live link was redone (dead links' epochs count for nothing).
-                p.epoch[slice(None) if np.count_nonzero(redo) == p.count else redo] = now
-        kept, masks = [], []
-        for p, m in [*zip(parts, stale, strict=True), (new, np.ones(new.recv.shape[0], dtype=bool))]:
-            if p.count:
-                kept.append(p)
-                masks.append(m)
-        recomputed = sum(int(np.count_nonzero(m & ~p.dead)) for p, m in zip(kept, masks, strict=True))
+        recomputed = new.count
+        for p, redo in zip(parts, stale, strict=True):
+            n_redo = int(np.count_nonzero(redo))
+            # Every live link (a whole-mesh deformation) at once, without
+            # their indices; dead links' epochs count for nothing.
+            todo = None if n_redo == p.count else np.flatnonzero(redo)
+            seconds = np.add(seconds, self._coefficients(p, todo))
+            p.epoch[slice(None) if todo is None else todo] = now
+            recomputed += n_redo
+        seconds = np.add(seconds, self._coefficients(new))
+        kept = [p for p in [*parts, new] if p.count]
         self._link_stats = self._stats(kept, tested + more, t_refine, seconds, recomputed, new.count)
         return kept
 

@@ -385,7 +385,7 @@ def test_links_to_clusters_inside_a_rigid_part_turn_with_it(monkeypatch):
         s.update_geometry(w)
         B = s.face_radiosity(E)
         for p in s._links:
-            s._coefficients(p, ~p.dead)
+            s._coefficients(p, np.flatnonzero(~p.dead))
         return s, B, s.face_radiosity(E)
 
     s, B, B_fresh = solve()
