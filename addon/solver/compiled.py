@@ -135,11 +135,11 @@ def _jit(fn, contract=True):
     without numba (then unused).
 
     With ``contract``, a product and a sum may be fused into one FMA
-    instruction, rounded once: one instruction for two, and no less accurate
-    (the 32K wobble's frame 5% faster, its far coefficients 12%, B within
-    2.6e-5 of its peak of the unfused kernels'; docs/design.md, "Compiled
-    kernels"). No other reordering: each kernel still computes what its
-    numpy counterpart does in its order."""
+    instruction, rounded once instead of twice: one instruction for two (the
+    32K wobble's frame 5% faster, its far coefficients 12%, B within 2.6e-5
+    of its peak of the unfused kernels'; docs/design.md, "Compiled
+    kernels"). Nothing else is reordered: each kernel still computes what
+    its numpy counterpart does, in its order."""
     if numba is None:
         return fn
     flags = {"fastmath": {"contract"}} if contract else {}
