@@ -808,7 +808,7 @@ class History:
                 # In pieces on all cores, each into its own histogram.
                 k = p.epoch.shape[0]
                 size = compiled.piece_size(k, 1 << 20)
-                counts = np.zeros((-(-k // size) if k else 0, 256), dtype=np.int64)
+                counts = np.zeros((-(-k // size), 256), dtype=np.int64)
 
                 def part(lo, hi, p=p, size=size, counts=counts):
                     compiled.epoch_count(p.epoch[lo:hi], p.dead[lo:hi], counts[lo // size])

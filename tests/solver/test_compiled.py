@@ -377,16 +377,31 @@ def test_budget_priority_matches(monkeypatch):
         assert pa.size and (pa > 0).mean() > 0.9
 
 
-def test_history_motion_matches(monkeypatch):
-    """Each node's motion since each kept geometry (the staleness' input)."""
+def test_history_motion_and_uses_match(monkeypatch):
+    """Each node's motion since each kept geometry (the staleness' input)
+    and the live links per row, in pieces on two threads (three pieces
+    each, so that one thread takes two)."""
+    from types import SimpleNamespace
+
     from .test_subsurface import _bump
 
+    monkeypatch.setattr(compiled, "THREADS", 2)
+    monkeypatch.setattr(compiled, "piece_size", lambda n, chunk=None: max(1, -(-n // 3)))
     s, v, _, _ = _bumped(3, 0.7)
     s.update_geometry(_bump(v, 3.0) * 1.01)
-    assert s._history.rows > 1
-    a, b = both(monkeypatch, s._history.motion, s.geom, MARBLE)
-    assert a.shape == b.shape == (s._history.rows, s.tree.n_nodes) and a.max() > 0
+    history = s._history
+    assert history.rows > 1
+    a, b = both(monkeypatch, history.motion, s.geom, MARBLE)
+    assert a.shape == b.shape == (history.rows, s.tree.n_nodes) and a.max() > 0
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    rng = np.random.default_rng(7)
+    parts = [
+        SimpleNamespace(epoch=rng.integers(0, history.rows, k).astype(np.uint8), dead=rng.random(k) < 0.3)
+        for k in (1000, 4, 0)
+    ]
+    c, d = both(monkeypatch, history.uses, parts)
+    expected = sum(np.bincount(p.epoch[~p.dead], minlength=history.rows) for p in parts)
+    assert np.array_equal(c, expected) and np.array_equal(d, expected) and c.sum() > 0
 
 
 def test_push_down_matches(monkeypatch, scene):
