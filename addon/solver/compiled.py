@@ -196,7 +196,7 @@ def _exp_parts(x):
 @_jit
 def link_badness(table, normal, r, e, z_r, z_v, sigma, transport_scale,
                  absolute, relative, emitter_scale, receiver_scale, bad_e, bad_r, cubature, n_leaves, radius64,
-                 child_ptr, action, counts):
+                 child_ptr, action, counts, bound, separation):
 # fmt: on
     """``links._link_badness`` for the default oracle, into ``bad_e``,
     ``bad_r`` (k,) and ``cubature`` (k,) bool, in single precision as the
@@ -218,7 +218,11 @@ def link_badness(table, normal, r, e, z_r, z_v, sigma, transport_scale,
     Unless ``action`` is empty, it also decides each candidate's part in its
     refinement round, as ``round_counts`` (into ``action`` (k,) int8 and
     ``counts`` (6,)), from the nodes' radii ``radius64`` in double precision
-    as the numpy code's: the block has the nodes' data at hand."""
+    as the numpy code's: the block has the nodes' data at hand. Unless
+    ``bound`` is None, it and ``separation`` (k,) get what
+    ``links.link_badness`` says of them (a kernel of its own, numba's for
+    a None argument: the bounds' two operations a channel cost 10-27% of
+    the kernel's time)."""
     zv_max = z_v.max()
     rounds = action.shape[0] > 0
     if rounds:
@@ -227,10 +231,11 @@ def link_badness(table, normal, r, e, z_r, z_v, sigma, transport_scale,
     leaf_a, rad_a, rad_b = np.empty(_BLOCK, np.bool_), np.empty(_BLOCK), np.empty(_BLOCK)
     inv_relative = _ONE / relative
     emitter_k, receiver_k = emitter_scale / _F(6.0), receiver_scale / _TWO
-    block = np.empty((15, _BLOCK), np.float32)
+    block = np.empty((17, _BLOCK), np.float32)
     ww, wN, r_e, reach, r_r, area_e, leaf_e = block[0], block[1], block[2], block[3], block[4], block[5], block[6]
     be, br, cub, over, near_r, near_v, p_r, p_v = block[7], block[8], block[9], block[10], block[11], block[12], \
         block[13], block[14]
+    bp, least = block[15], block[16]
     bits_r, bits_v = np.empty(_BLOCK, np.int32), np.empty(_BLOCK, np.int32)
     two_r, two_v = bits_r.view(np.float32), bits_v.view(np.float32)
     k = r.shape[0]
@@ -252,7 +257,7 @@ def link_badness(table, normal, r, e, z_r, z_v, sigma, transport_scale,
                 reach[j], r_r[j] = table[a, 3] + x, max(table[a, 3], zv_max * table[a, 6])
             leaf_e[j] = table[b, 5]
             area_e[j] = table[b, 4]
-            be[j], br[j], cub[j], over[j] = _ZERO, _ZERO, _ZERO, _ZERO
+            be[j], br[j], cub[j], over[j], bp[j], least[j] = _ZERO, _ZERO, _ZERO, _ZERO, _ZERO, _CAP
             if rounds:
                 leaf_a[j], rad_a[j], rad_b[j] = leaf, radius64[a], radius64[b]
         for c in range(3):
@@ -266,6 +271,8 @@ def link_badness(table, normal, r, e, z_r, z_v, sigma, transport_scale,
                 p_v[j], bits_v[j] = _exp_parts(sg * max(near_v[j], zv))
             for j in range(m):
                 sep = min(near_r[j], near_v[j])
+                if bound is not None:
+                    least[j] = min(least[j], sep)
                 touch = not sep > _TINY_SEP
                 over[j] = _ONE if touch else over[j]
                 inv_sep = _ONE / (_ONE if touch else sep)
@@ -292,12 +299,18 @@ def link_badness(table, normal, r, e, z_r, z_v, sigma, transport_scale,
                 inv_budget = min(inv_relative, max(transport, _TINY) * inv_absolute)
                 be[j] = max(be[j], err_e * inv_budget)
                 br[j] = max(br[j], max(err_r * inv_budget, _FIFTH * q_r))
+                if bound is not None:
+                    bp[j] = max(bp[j], err_point * inv_budget)
                 cub[j] = _ONE if (is_leaf_e and err_point * inv_budget > _ONE) else cub[j]
         for j in range(m):
             if over[j] > _ZERO:
                 bad_e[lo + j], bad_r[lo + j], cubature[lo + j] = np.inf, np.inf, False
             else:
                 bad_e[lo + j], bad_r[lo + j], cubature[lo + j] = be[j], br[j], cub[j] > _ZERO
+        if bound is not None:
+            for j in range(m):
+                bound[lo + j] = np.inf if over[j] > _ZERO else max(bp[j], br[j])
+                separation[lo + j] = least[j]
         if rounds:
             for j in range(m):
                 i = lo + j
@@ -1858,6 +1871,82 @@ def motion(now, then, rows, z_v, out, first, last):
             turn = math.sqrt((now[3, i] - then[3, h, i]) ** 2 + (now[4, i] - then[4, h, i]) ** 2
                              + (now[5, i] - then[5, h, i]) ** 2)  # fmt: skip
             out[h, i] = shift + abs(now[6, i] - then[6, h, i]) + z_v * turn
+
+
+@_jit
+def moves(now, area, spread, then, extent, rows, z_v, out, first, last):
+    """``links.History.moves`` of nodes [first, last) into ``out`` (rows,
+    n, 8) float32: ``now`` (7, n) node components, ``then`` (7, capacity,
+    n) and ``extent`` (2, capacity, n) the history's."""
+    up = 1.0 + 1e-6
+    for h in range(rows):
+        for i in range(first, last):
+            for c in range(3):
+                out[h, i, c] = now[c, i] - then[c, h, i]
+            turn = math.sqrt((now[3, i] - then[3, h, i]) ** 2 + (now[4, i] - then[4, h, i]) ** 2
+                             + (now[5, i] - then[5, h, i]) ** 2)  # fmt: skip
+            r, r0 = now[6, i], np.float64(then[6, h, i])
+            out[h, i, 3] = z_v * turn * up
+            out[h, i, 4] = abs(r - r0) * up
+            size = max(_grown(r, r0), _grown(max(r, z_v * spread[i]), max(r0, z_v * np.float64(extent[1, h, i]))))
+            out[h, i, 5] = _grown(area[i], np.float64(extent[0, h, i])) * size * size * size * up
+
+
+@_jit
+def _grown(now, then):
+    """``links._ratio``."""
+    if now <= then:
+        return 1.0
+    return now / then if then > 0.0 else np.inf
+
+
+@_jit
+def retest(recv, emit, epoch, badness, separation, head, bounds, moves, sigma, slack, margin, lo, hi, out):
+    """``links.retest`` for the far links ``[lo, hi)``, into ``out[lo:]``
+    (k,) int64; returns how many. Blocks of links, as ``link_badness``: the
+    ends' changes are read into contiguous arrays first, so that the bounds'
+    loop has no branch and vectorises (on one thread, 12 against 20 ns a
+    link of the 32K wobble with the reads and the tests in one loop)."""
+    count = lo
+    rows = moves.shape[0]
+    block = np.empty((5, _BLOCK), np.float32)
+    u0, u1, u2, extra, grow = block[0], block[1], block[2], block[3], block[4]
+    skip = np.empty(_BLOCK, np.bool_)
+    new_bad, new_sep = np.empty(_BLOCK), np.empty(_BLOCK)
+    for start in range(lo, hi, _BLOCK):
+        m = min(_BLOCK, hi - start)
+        for j in range(m):
+            i = start + j
+            h = min(np.int64(epoch[i]), rows - 1)
+            a, b = recv[i], emit[i]
+            u0[j] = moves[h, b, 0] - moves[h, a, 0]
+            u1[j] = moves[h, b, 1] - moves[h, a, 1]
+            u2[j] = moves[h, b, 2] - moves[h, a, 2]
+            extra[j] = moves[h, a, 3] + moves[h, a, 4] + moves[h, b, 4]
+            grow[j] = moves[h, a, 5] * moves[h, b, 5]
+        for j in range(m):
+            i = start + j
+            x0, x1, x2 = np.float64(u0[j]), np.float64(u1[j]), np.float64(u2[j])
+            d = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) + extra[j] + slack
+            s = np.float64(separation[i])
+            s1 = s - d
+            x = sigma * d
+            rho = s / s1
+            rho3 = rho * rho * rho
+            bound = badness[i] * (rho3 * rho3 * grow[j] / (1.0 - x))
+            skip[j] = (s1 > 1e-9) & (x < 0.5) & (bound <= margin)
+            new_bad[j], new_sep[j] = bound * (1.0 + 1e-6), s1 * (1.0 - 1e-6)
+        for j in range(m):
+            i = start + j
+            if not head[i]:
+                continue
+            seven = (bounds[1] <= i < bounds[2]) or bounds[3] <= i
+            if skip[j] and epoch[i] < rows and not seven:
+                badness[i], separation[i] = new_bad[j], new_sep[j]
+            else:
+                out[count] = i
+                count += 1
+    return count - lo
 
 
 @_jit

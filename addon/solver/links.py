@@ -94,6 +94,10 @@ class SolidAngleOracle:
     form_factor_tolerance: float = 1e-3
 
 
+# ``retest`` skips a link whose badness provably stays below this: below 1
+# by far more than the single-precision rounding of the oracle's estimates.
+_RETEST_MARGIN = 0.999
+
 # Kept coefficients are single precision (computed in double): their
 # rounding (6e-8) is far below any tolerance, and memory and gather time halve.
 COEF_DTYPE = np.float32
@@ -129,6 +133,13 @@ class Links:
     epoch : (k,) uint8
         Row of the ``History`` whose geometry each coefficient was computed
         at (incremental mode).
+    badness, separation : (k,) float32
+        For a far link with the centroid rule, at its epoch's geometry: an
+        upper bound on its badness (``link_badness(..., bounds=True)``; inf
+        where not known) and a lower bound on its separation, mm, from which
+        ``retest`` proves that the oracle still accepts it as it is
+        (incremental mode, from a whole-mesh update on; None before, and
+        after an update that tests only some of the links).
     """
 
     recv: np.ndarray
@@ -139,6 +150,8 @@ class Links:
     by_receiver: bool = True
     dead: np.ndarray = None
     epoch: np.ndarray = None
+    badness: np.ndarray = None
+    separation: np.ndarray = None
 
     def __post_init__(self):
         if self.dead is None:
@@ -165,7 +178,8 @@ class Links:
 
     @property
     def nbytes(self):
-        return sum(a.nbytes for a in (self.recv, self.emit, self.cluster_coef, self.leaf_coef))
+        arrays = (self.recv, self.emit, self.cluster_coef, self.leaf_coef, self.dead, self.epoch)
+        return sum(a.nbytes for a in (*arrays, self.badness, self.separation) if a is not None)
 
 
 def arrange(n_leaves, far, cubature, near, by_receiver):
@@ -349,13 +363,65 @@ def changed_links(bad_e, bad_r, cubature, cuts, head=None):
     return np.flatnonzero(~same)
 
 
+def retest(links, head, moves, material, slack):
+    """The far links of ``links`` among ``head`` (bounds[4],) bool that the
+    oracle must test again (sorted indices): all but those whose bounds
+    (``Links.badness``, ``Links.separation``) prove that it still accepts
+    them with the centroid rule after their nodes' changes since their
+    epoch (``History.moves`` (rows, n, 8)); those get bounds for the
+    geometry now (their coefficients are recomputed at it). ``slack``: mm
+    added to each link's motion for the single-precision rounding of the
+    positions.
+
+    The proof: the separation ``s`` from the receiver's poles shrinks by at
+    most ``D``, the ends' relative shift plus the receiver's poles' shift
+    from its turn plus both radii's changes; so the kernel's length
+    ``1 / kappa`` by at most ``rho = s / (s - D)``; the transport at the
+    closest approach (the budget's inverse) grows by at most
+    ``rho^3 e^(sigma D)`` times the emitter's area ratio; the emitter's
+    error (``q^3``) by ``rho^3`` and the receiver's (``q^2``, ``q``) by
+    less, times their extents' ratios cubed. So the badness grows by at most
+    ``rho^6 e^(sigma D) g_r g_e`` (``e^x <= 1 / (1 - x)``), and a link whose
+    bound stays below ``_RETEST_MARGIN`` needs no test. 7-point links are
+    always tested (the oracle may now give them the centroid rule)."""
+    n_far = int(links.bounds[4])
+    sigma = float(material.sigma_tr.max())
+    if compiled.ENABLED:
+        out = np.empty(n_far, np.int64)
+        found = {}
+        args = (links.recv, links.emit, links.epoch, links.badness, links.separation, head, links.bounds, moves)
+
+        def part(lo, hi):
+            found[lo] = compiled.retest(*args, sigma, slack, _RETEST_MARGIN, lo, hi, out)
+
+        compiled.parallel_map(part, n_far, compiled.piece_size(n_far, 1 << 20))
+        return np.concatenate([out[lo : lo + n] for lo, n in sorted(found.items())] or [out[:0]])
+    idx = np.flatnonzero(head)
+    point = ~(((links.bounds[1] <= idx) & (idx < links.bounds[2])) | (links.bounds[3] <= idx))
+    h = links.epoch[idx].astype(np.int64)
+    point &= h < moves.shape[0]
+    h = np.minimum(h, moves.shape[0] - 1)
+    a, b = moves[h, links.recv[idx]].astype(np.float64), moves[h, links.emit[idx]].astype(np.float64)
+    D = np.linalg.norm(b[:, :3] - a[:, :3], axis=1) + a[:, 3] + a[:, 4] + b[:, 4] + slack
+    s = links.separation[idx].astype(np.float64)
+    x = sigma * D
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        rho = s / (s - D)
+        bound = links.badness[idx] * (rho**6 * a[:, 5] * b[:, 5] / (1.0 - x))
+    skip = point & (s - D > 1e-9) & (x < 0.5) & (bound <= _RETEST_MARGIN)
+    at = idx[skip]
+    links.badness[at] = (bound[skip] * (1.0 + 1e-6)).astype(np.float32)
+    links.separation[at] = ((s - D)[skip] * (1.0 - 1e-6)).astype(np.float32)
+    return idx[~skip]
+
+
 def _no_links():
     """Empty far (k, 2), cubature (k,) and near (j, 2) arrays that own their
     data (``compiled.refine_round`` grows them in place)."""
     return np.empty((0, 2), np.int64), np.empty(0, bool), np.empty((0, 2), np.int64)
 
 
-def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
+def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None, bounds=False):
     """``_link_badness`` in blocks small enough for the temporaries to stay
     in cache, in single precision: the oracle compares estimates with
     budgets, which need no more (and it runs twice as fast). With the
@@ -364,9 +430,17 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
     the piece size) also has each piece decide and count its candidates'
     parts in their refinement round (in ``compiled.link_badness``'s pass, or
     ``compiled.round_counts`` after the solid-angle oracle) while its links
-    are in cache."""
+    are in cache.
+
+    With ``bounds``, also each link's ``Links.badness`` and
+    ``Links.separation`` (k,) float32 at this geometry, for ``retest``: the
+    largest over channels of the centroid rule's emitter badness and of the
+    receiver badness (inf where the nodes overlap, and for the solid-angle
+    oracle, whose links are always re-tested), and the smallest separation
+    from the receiver's poles."""
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
+    bound, separation = (np.empty(k if bounds else 0, dtype=np.float32) for _ in range(2))
     geom = oracle_geometry(geom, oracle)
     if round_counts is None:
         # No round to decide: an empty ``action`` tells the kernel so.
@@ -393,18 +467,22 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None):
                 table, geom.normal, r[lo:hi], e[lo:hi],
                 *constants, *scalars, bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi], n_leaves, radius64, child_ptr,
                 action[lo:hi] if action.size else action, counts[lo // size if size else 0],
+                bound[lo:hi] if bounds else None, separation[lo:hi] if bounds else None,
             )  # fmt: skip
 
         compiled.parallel_map(part, k, size)
-        return bad_e, bad_r, cubature
+        return (bad_e, bad_r, cubature, bound, separation) if bounds else (bad_e, bad_r, cubature)
 
     def block(lo, hi):
-        bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = _link_badness(geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle)
+        out = _link_badness(geom, is_leaf, r[lo:hi], e[lo:hi], material, oracle)
+        bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi] = out[:3]
+        if bounds:
+            bound[lo:hi], separation[lo:hi] = out[3:]
 
     _for_blocks(block, k, _BLOCK)
     if round_counts is not None:
         compiled.parallel_map(count, k, size)
-    return bad_e, bad_r, cubature
+    return (bad_e, bad_r, cubature, bound, separation) if bounds else (bad_e, bad_r, cubature)
 
 
 class _Single:
@@ -469,7 +547,8 @@ def _solid_angle_badness(geom, is_leaf, r, e, oracle):
     bad_r = np.minimum(spread, 2 * np.pi) / oracle.e1
     bad_e[overlap] = np.inf
     bad_r[overlap] = np.inf
-    return bad_e, bad_r, np.zeros(r.shape[0], dtype=bool)
+    k = r.shape[0]
+    return bad_e, bad_r, np.zeros(k, dtype=bool), np.full(k, np.inf, np.float32), np.zeros(k, np.float32)
 
 
 def _link_badness(geom, is_leaf, r, e, material, oracle):
@@ -490,6 +569,8 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
     ``normal_spread``, which counts as its extent where larger); a leaf
     receiver's is zero (it is evaluated at its own centroid). The link's transport is bounded by a point sample at
     the closest approach.
+
+    Also returns the bounds of ``link_badness(..., bounds=True)`` (k,) each.
     """
     if isinstance(oracle, SolidAngleOracle):
         return _solid_angle_badness(geom, is_leaf, r, e, oracle)
@@ -508,6 +589,7 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
     bad_e, bad_r = np.zeros(k, dtype=w.dtype), np.zeros(k, dtype=w.dtype)
     cubature = np.zeros(k, dtype=bool)
     overlap = np.zeros(k, dtype=bool)
+    bad_point, least = np.zeros(k, dtype=w.dtype), np.full(k, 1e5, dtype=w.dtype)
     R_total = material.total_diffuse_reflectance
     for c in range(3):
         # Python floats, which keep single-precision arrays single.
@@ -515,6 +597,7 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
         near_r = np.sqrt(np.maximum(ww + 2.0 * z_r * wN + z_r**2, 0.0)) - reach
         near_v = np.sqrt(np.maximum(ww - 2.0 * z_v * wN + z_v**2, 0.0)) - reach
         sep = np.minimum(near_r, near_v)
+        least = np.minimum(least, sep)
         over = ~(sep > 1e-9)  # touching counts as overlapping (and 3 / sep stays finite)
         overlap |= over
         sep = np.where(over, 1.0, sep)
@@ -543,10 +626,12 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
         # kernel's length: beyond that the linear push-down of e^{-q} is
         # meaningless (and can go negative).
         bad_r = np.maximum(bad_r, np.maximum(oracle.receiver_scale * err_r / budget, 0.2 * q_r))
+        bad_point = np.maximum(bad_point, err_point / budget)
         cubature |= leaf_e & (err_point > budget)
     bad_e[overlap] = np.inf
     bad_r[overlap] = np.inf
-    return bad_e, bad_r, cubature
+    bound = np.where(overlap, np.inf, np.maximum(bad_point, bad_r))
+    return bad_e, bad_r, cubature, bound.astype(np.float32), least.astype(np.float32)
 
 
 def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=True, out=None, dead=None):
@@ -766,13 +851,15 @@ class History:
     and their row goes.
 
     ``data`` (7, capacity, n) float32: centroid x, y, z, normal x, y, z and
-    radius, one component per plane; ``corners`` (9, capacity, L) float32:
-    each leaf triangle's vertices (tree order; x, y, z of the first, ...),
-    for the near links (``relative_staleness``).
+    radius, one component per plane; ``extent`` (2, capacity, n) float32:
+    area and normal spread (for ``moves``); ``corners`` (9, capacity, L)
+    float32: each leaf triangle's vertices (tree order; x, y, z of the
+    first, ...), for the near links (``relative_staleness``).
     """
 
     def __init__(self, geom, corners, capacity=16):
         self.data = np.empty((7, capacity, geom.centroid.shape[0]), dtype=np.float32)
+        self.extent = np.empty((2, capacity, geom.centroid.shape[0]), dtype=np.float32)
         self.corners = np.empty((9, capacity, corners.shape[1]), dtype=np.float32)
         self.rows = 0
         self.live = None  # live links per row at the last compaction
@@ -787,6 +874,7 @@ class History:
         ``History.corners``); returns its row (the new epoch)."""
         h = self.rows
         self.data[:, h] = components(geom)
+        self.extent[:, h] = geom.area, geom.normal_spread
         self.corners[:, h] = corners
         self.rows += 1
         return h
@@ -843,6 +931,7 @@ class History:
         for to, row in enumerate(keep):
             if to != row:
                 self.data[:, to] = self.data[:, row]
+                self.extent[:, to] = self.extent[:, row]
                 self.corners[:, to] = self.corners[:, row]
         self.rows = keep.size
 
@@ -888,6 +977,42 @@ class History:
             + np.abs(d[6])
             + float(material.z_v.max()) * np.sqrt(d[3] ** 2 + d[4] ** 2 + d[5] ** 2)
         )
+
+    def moves(self, geom, material):
+        """Each node's change since each row (rows, n, 8) float32, for
+        ``retest``: its centroid's shift (3), its poles' shift from its
+        normal's turn (``z_v |n - n_then|``), its radius change, and its
+        growth: its area's ratio (at least 1) times the cube of the largest
+        ratio (at least 1) of its radius and of its receiver extent
+        ``max(radius, z_v normal_spread)`` (inf where one grew from zero);
+        two more for a row of 32 bytes. Each rounded away from zero."""
+        z_v = float(material.z_v.max())
+        n = geom.radius.shape[0]
+        out = np.zeros((self.rows, n, 8), dtype=np.float32)
+        if compiled.ENABLED:
+            now = components(geom)
+            args = (now, geom.area, geom.normal_spread, self.data, self.extent, self.rows, z_v, out)
+            compiled.parallel_map(lambda lo, hi: compiled.moves(*args, lo, hi), n)
+            return out
+        then, (then_area, then_spread) = self.data[:, : self.rows].astype(np.float64), self.extent[:, : self.rows]
+        d = components(geom)[:, None, :] - then
+        extent = np.maximum(geom.radius, z_v * geom.normal_spread)
+        size = (
+            _ratio(geom.radius, then[6]),
+            _ratio(extent, np.maximum(then[6], z_v * then_spread.astype(np.float64))),
+        )
+        out[..., :3] = np.moveaxis(d[:3], 0, -1)
+        out[..., 3] = z_v * np.sqrt(d[3] ** 2 + d[4] ** 2 + d[5] ** 2) * (1.0 + 1e-6)
+        out[..., 4] = np.abs(d[6]) * (1.0 + 1e-6)
+        out[..., 5] = _ratio(geom.area, then_area) * np.maximum(*size) ** 3 * (1.0 + 1e-6)
+        return out
+
+
+def _ratio(now, then):
+    """``now / then``, at least 1 (inf where ``then`` is 0 and ``now`` not)."""
+    then = then.astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(now <= then, 1.0, now / then)
 
 
 def components(geom, dtype=np.float64):

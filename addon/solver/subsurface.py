@@ -394,7 +394,7 @@ class SubsurfaceSolver:
                 keep = oldest & same[p.recv] & same[p.emit]
                 p.epoch[keep] = now
                 m |= oldest & ~keep
-        kept = self._relink_stale(parts, stale, now)
+        kept = self._relink_stale(parts, stale, now, proof=score is None)
         history.compact(kept)
         if self._deferred:
             for sc, m in zip(score, stale, strict=True):
@@ -481,29 +481,61 @@ class SubsurfaceSolver:
             self._corner_planes = np.ascontiguousarray(corners, dtype=np.float32)
         return self._corner_planes
 
-    def _relink_stale(self, parts, stale, now):
+    def _relink_stale(self, parts, stale, now, proof=False):
         """Re-test the stale links only (at most ``update_budget`` of them,
         those that matter most first; the rest keep their coefficients until
         a later solve): those the oracle still accepts with the same emitter rule get
         new coefficients in place; the others are dropped and refined again
         from themselves, and the links that result form a new part. Links
         that could now be coarser stay as they are (they are accurate, only
-        more than needed) until the next full re-link."""
+        more than needed) until the next full re-link. With ``proof`` (every
+        live link stale: a whole-mesh deformation, whose links mostly move
+        together), the links whose bounds prove the oracle's answer the same
+        are not tested (``links.retest``). The stale links of a scored
+        update are those that moved most, for which the proof seldom holds
+        (6% of a Suzanne pose's): they are all tested, and the bounds of
+        their part dropped."""
         t0 = time.perf_counter()
         is_leaf = self.tree.is_leaf
         single = lk.oracle_geometry(self.geom, self.oracle)
+        moves = self._history.moves(self.geom, self.material) if proof else None
+        # The single-precision rounding of the positions and of their
+        # shifts, for each of the coordinates a link's motion sums.
+        slack = 16.0 * 2.0**-24 * float(np.abs(self.geom.centroid).max(initial=0.0) + self.geom.radius.max(initial=0.0))
         restart, switch, switch_cubature, tested = [], [], [], 0
         for p, redo in zip(parts, stale, strict=True):
             head = redo[: p.bounds[4]]  # near links stay near
-            n_redo = int(np.count_nonzero(head))
-            tested += n_redo
-            # Most far links to re-test (a whole-mesh deformation): all of
-            # them in place, the others' answers unused, rather than
-            # gathered (two gathers took 5% of such an update).
-            dense = 2 * n_redo > head.size
-            idx = None if dense else np.flatnonzero(head)
+            if proof and p.badness is not None:
+                idx = lk.retest(p, head, moves, self.material, slack)
+                n_test = idx.size
+            else:
+                idx, n_test = None, int(np.count_nonzero(head))
+            if not proof and n_test:
+                # Cheaper to drop than to keep for the tested links: the
+                # next whole-mesh update tests every link once.
+                p.badness = p.separation = None
+            elif proof and p.badness is None:
+                p.badness, p.separation = (
+                    np.full(p.recv.shape[0], np.inf, np.float32),
+                    np.zeros(p.recv.shape[0], np.float32),
+                )
+            keep = p.badness is not None
+            # Most far links to test (a whole-mesh deformation after a
+            # re-link): all of them in place, the others' answers unused,
+            # rather than gathered (two gathers took 5% of such an update).
+            dense = 2 * n_test > head.size
+            if not dense and idx is None:
+                idx = np.flatnonzero(head)
+            tested += head.size if dense else n_test
             r, e = (p.recv[: head.size], p.emit[: head.size]) if dense else (p.recv[idx], p.emit[idx])
-            bad_e, bad_r, cubature = lk.link_badness(single, is_leaf, r, e, self.material, self.oracle)
+            bad_e, bad_r, cubature, *bounds = lk.link_badness(
+                single, is_leaf, r, e, self.material, self.oracle, bounds=keep
+            )
+            if keep and dense:
+                np.copyto(p.badness[: head.size], bounds[0], where=head)
+                np.copyto(p.separation[: head.size], bounds[1], where=head)
+            elif keep:
+                p.badness[idx], p.separation[idx] = bounds
             cuts = p.bounds if dense else np.searchsorted(idx, p.bounds)
             changed = lk.changed_links(bad_e, bad_r, cubature, cuts, head if dense else None)
             fail = ~((bad_e[changed] <= 1.0) & (bad_r[changed] <= 1.0))

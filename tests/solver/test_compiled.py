@@ -404,6 +404,49 @@ def test_history_motion_and_uses_match(monkeypatch):
     assert np.array_equal(c, expected) and np.array_equal(d, expected) and c.sum() > 0
 
 
+def test_retest_and_history_moves_match(monkeypatch):
+    """Each node's change since each kept geometry, and the far links whose
+    bounds prove the oracle's answer (in pieces on two threads), with the
+    compiled kernels and the numpy code: the same links skip, and their new
+    bounds agree."""
+    monkeypatch.setattr(compiled, "THREADS", 2)
+    monkeypatch.setattr(compiled, "piece_size", lambda n, chunk=None: max(1, -(-n // 3)))
+    v, f = ball(3)
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    E = sun(v, f)
+    s.face_radiosity(E)
+    for k in (1, 2):
+        s.update_geometry(v + 0.5 * np.sin(v[:, [1, 2, 0]] / 12.0 + 0.3 * k))
+        s.face_radiosity(E)
+    s.update_geometry(
+        v + 0.5 * np.sin(v[:, [1, 2, 0]] / 12.0 + 0.9) + 0.01 * np.random.default_rng(2).normal(size=v.shape)
+    )
+    history = s._history
+    history.push(s.geom, s._corners())
+    a, b = both(monkeypatch, history.moves, s.geom, MARBLE)
+    assert a.shape == b.shape == (history.rows, s.tree.n_nodes, 8) and np.abs(a[..., :5]).max() > 0
+    np.testing.assert_allclose(a, b, rtol=2e-6, atol=1e-7)
+    p = max(s._links, key=lambda p: p.recv.shape[0])
+    assert p.badness is not None
+    head = ~p.dead[: p.bounds[4]]
+    head[::7] = False
+    saved = p.badness.copy(), p.separation.copy()
+    idx_c = lk.retest(p, head, a, MARBLE, 1e-5)
+    after_c = p.badness.copy(), p.separation.copy()
+    p.badness, p.separation = saved[0].copy(), saved[1].copy()
+    monkeypatch.setattr(compiled, "ENABLED", False)
+    idx_n = lk.retest(p, head, a, MARBLE, 1e-5)
+    assert np.array_equal(idx_c, idx_n) and 0 < idx_c.size < 0.9 * np.count_nonzero(head)
+    np.testing.assert_allclose(after_c[0], p.badness, rtol=1e-6)
+    np.testing.assert_allclose(after_c[1], p.separation, rtol=1e-6)
+    # Only the skipped links' bounds move.
+    still = np.ones(p.recv.shape[0], bool)
+    still[np.setdiff1d(np.flatnonzero(head), idx_c)] = False
+    for after in (after_c, (p.badness, p.separation)):
+        assert np.array_equal(after[0][still], saved[0][still]) and np.array_equal(after[1][still], saved[1][still])
+        assert np.all(after[0][~still] > saved[0][~still]) and np.all(after[1][~still] < saved[1][~still])
+
+
 def test_push_down_matches(monkeypatch, scene):
     _, _, tree, g = scene
     acc = np.random.default_rng(1).normal(size=(tree.n_nodes, 7, 3))

@@ -268,6 +268,71 @@ def test_a_whole_mesh_deformation_retests_the_links_in_place(monkeypatch):
     np.testing.assert_allclose(R, _same_tree(s, wobbled(3), E), rtol=1e-5)
 
 
+def _wobbled(v, k, amplitude=0.5):
+    return v + amplitude * np.sin((v - v.mean(axis=0))[:, [1, 2, 0]] / 12.0 + 0.3 * k)
+
+
+def test_a_whole_mesh_update_skips_only_links_the_oracle_still_accepts(monkeypatch):
+    """Through small and large whole-mesh deformations and a rigid turn,
+    every far link whose bounds let it skip the oracle's test
+    (``links.retest``) is, tested, accepted with the centroid rule, and
+    its bounds hold; most links of a small step skip, few of a large one."""
+    from addon.solver import links as lk
+
+    v, f = ball(3)
+    m = Material.preset("marble")
+    E = sun(v, f)
+    s = SubsurfaceSolver(v, f, m, mode="incremental")
+    s.face_radiosity(E)
+    real, seen = lk.retest, []
+
+    def checked(links, head, moves, material, slack):
+        idx = real(links, head, moves, material, slack)
+        skipped = np.setdiff1d(np.flatnonzero(head), idx)
+        r, e = links.recv[skipped], links.emit[skipped]
+        bad_e, bad_r, cubature, bound, sep = lk.link_badness(s.geom, s.tree.is_leaf, r, e, m, s.oracle, bounds=True)
+        assert np.all(bad_e <= 1.0) and np.all(bad_r <= 1.0) and not cubature.any()
+        assert np.all(links.badness[skipped] >= bound * (1 - 1e-5))
+        assert np.all(links.separation[skipped] <= sep * (1 + 1e-5))
+        seen[-1].append((skipped.size, int(np.count_nonzero(head))))
+        return idx
+
+    monkeypatch.setattr(lk, "retest", checked)
+    turn = np.array([[np.cos(0.2), -np.sin(0.2), 0.0], [np.sin(0.2), np.cos(0.2), 0.0], [0.0, 0.0, 1.0]])
+    steps = [_wobbled(v, k) for k in range(1, 5)] + [_wobbled(v, 5, amplitude=4.0), _wobbled(v, 6) @ turn.T]
+    for w in steps:
+        seen.append([])
+        s.update_geometry(w)
+        s.face_radiosity(E)
+    share = [sum(a for a, _ in c) / max(1, sum(b for _, b in c)) for c in seen]
+    assert not seen[0]  # the links' first whole-mesh update gives them bounds
+    assert min(share[1:4]) > 0.5 and share[4] < 0.2, share
+
+
+def test_skipping_the_oracle_changes_no_answer(monkeypatch):
+    """The same links and B, bitwise, with every far link tested instead."""
+    from addon.solver import links as lk
+
+    v, f = ball(3)
+    m = Material.preset("marble")
+    E = sun(v, f)
+    solvers = [SubsurfaceSolver(v, f, m, mode="incremental") for _ in range(2)]
+    for s in solvers:
+        s.face_radiosity(E)
+    real = lk.retest
+    for k in range(1, 6):
+        out = []
+        for s, skip in zip(solvers, (True, False), strict=True):
+            retest = real if skip else lambda links, head, *_: np.flatnonzero(head)
+            monkeypatch.setattr(lk, "retest", retest)
+            s.update_geometry(_wobbled(v, k, amplitude=0.5 if k != 3 else 3.0))
+            out.append((s.face_radiosity(E), s.stats["links"], s.stats["tested"]))
+        (B, links, tested), (B_all, links_all, tested_all) = out
+        assert np.array_equal(B, B_all) and links == links_all
+        # A large step (k = 3) and the step back test about every link.
+        assert tested <= tested_all and (k != 2 or tested < 0.5 * tested_all)
+
+
 def test_incremental_stays_with_a_pose_that_keeps_bending():
     """Ten frames of a bend that goes further each time: links kept since
     earlier frames must be found stale as the pose goes on, so the answer
