@@ -409,6 +409,8 @@ def test_retest_and_history_moves_match(monkeypatch):
     bounds prove the oracle's answer (in pieces on two threads), with the
     compiled kernels and the numpy code: the same links skip, and their new
     bounds agree."""
+    from .test_subsurface import _wobbled
+
     monkeypatch.setattr(compiled, "THREADS", 2)
     monkeypatch.setattr(compiled, "piece_size", lambda n, chunk=None: max(1, -(-n // 3)))
     v, f = ball(3)
@@ -416,11 +418,9 @@ def test_retest_and_history_moves_match(monkeypatch):
     E = sun(v, f)
     s.face_radiosity(E)
     for k in (1, 2):
-        s.update_geometry(v + 0.5 * np.sin(v[:, [1, 2, 0]] / 12.0 + 0.3 * k))
+        s.update_geometry(_wobbled(v, k))
         s.face_radiosity(E)
-    s.update_geometry(
-        v + 0.5 * np.sin(v[:, [1, 2, 0]] / 12.0 + 0.9) + 0.01 * np.random.default_rng(2).normal(size=v.shape)
-    )
+    s.update_geometry(_wobbled(v, 3) + 0.01 * np.random.default_rng(2).normal(size=v.shape))
     history = s._history
     history.push(s.geom, s._corners())
     a, b = both(monkeypatch, history.moves, s.geom, MARBLE)

@@ -225,6 +225,11 @@ def test_incremental_relinks_only_stale_links_after_a_local_deformation():
     assert max(parts) == _MAX_PARTS + 1 and top < len(parts) - 1 and parts[top + 1] <= 3, parts
 
 
+def _wobbled(v, k, amplitude=0.5):
+    """Frame ``k`` of a wobble of every vertex (up to ``amplitude`` mm)."""
+    return v + amplitude * np.sin((v - v.mean(axis=0))[:, [1, 2, 0]] / 12.0 + 0.3 * k)
+
+
 def test_a_whole_mesh_deformation_retests_the_links_in_place(monkeypatch):
     """Every link goes stale under a wobble of the whole mesh: each is
     re-tested where it is (about as many oracle tests as links, against
@@ -240,43 +245,35 @@ def test_a_whole_mesh_deformation_retests_the_links_in_place(monkeypatch):
     s = SubsurfaceSolver(v, f, m, mode="incremental")
     first = s.face_radiosity(E)
     fresh, full = s.stats["links"], s.stats["tested"]
-
-    def wobbled(k):
-        return v + 0.5 * np.sin((v - v.mean(axis=0))[:, [1, 2, 0]] / 12.0 + 0.3 * k)
-
     counts = []
     for k in range(1, 5):
-        s.update_geometry(wobbled(k))
+        s.update_geometry(_wobbled(v, k))
         B = s.face_radiosity(E)
         assert s.stats["recomputed"] == s.stats["links"]
         assert s.stats["tested"] < 0.6 * full
         counts.append(s.stats["links"])
-        assert np.max(np.abs(B - _same_tree(s, wobbled(k), E)) / B) < 0.01
+        assert np.max(np.abs(B - _same_tree(s, _wobbled(v, k), E)) / B) < 0.01
     assert fresh <= counts[0] <= counts[-1] < 1.1 * fresh, (fresh, counts)
     s.update_geometry(v.copy())
     np.testing.assert_allclose(s.face_radiosity(E), first, rtol=1e-5)
     assert s.stats["parts"] == 1 and s.stats["tested"] == full and s.stats["links"] == fresh
     for k in range(1, 3):
-        s.update_geometry(wobbled(k))
+        s.update_geometry(_wobbled(v, k))
         s.face_radiosity(E)
     grown = s.stats["links"]
     assert grown > fresh
     monkeypatch.setattr(subsurface, "_REGROWTH", 0.99 * grown / fresh)
-    s.update_geometry(wobbled(3))
+    s.update_geometry(_wobbled(v, 3))
     R = s.face_radiosity(E)
     assert s.stats["parts"] == 1 and s.stats["tested"] > 0.9 * full
-    np.testing.assert_allclose(R, _same_tree(s, wobbled(3), E), rtol=1e-5)
-
-
-def _wobbled(v, k, amplitude=0.5):
-    return v + amplitude * np.sin((v - v.mean(axis=0))[:, [1, 2, 0]] / 12.0 + 0.3 * k)
+    np.testing.assert_allclose(R, _same_tree(s, _wobbled(v, 3), E), rtol=1e-5)
 
 
 def test_a_whole_mesh_update_skips_only_links_the_oracle_still_accepts(monkeypatch):
     """Through small and large whole-mesh deformations and a rigid turn,
-    every far link whose bounds let it skip the oracle's test
-    (``links.retest``) is, tested, accepted with the centroid rule, and
-    its bounds hold; most links of a small step skip, few of a large one."""
+    the oracle accepts with the centroid rule every far link whose bounds
+    let it skip the test (``links.retest``), and its carried bounds hold;
+    most links of a small step skip, few of a large one."""
     from addon.solver import links as lk
 
     v, f = ball(3)
