@@ -138,8 +138,8 @@ class Links:
         upper bound on its badness (``link_badness(..., bounds=True)``; inf
         where not known) and a lower bound on its separation, mm, from which
         ``retest`` proves that the oracle still accepts it as it is
-        (incremental mode, from a whole-mesh update on; None before, and
-        after an update that tests only some of the links).
+        (incremental mode, from a whole-mesh update on; None before, in a
+        merged set, and after an update that tests only some of the links).
     """
 
     recv: np.ndarray
