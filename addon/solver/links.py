@@ -440,7 +440,7 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None, bound
     from the receiver's poles."""
     k = r.shape[0]
     bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
-    bound, separation = (np.empty(k if bounds else 0, dtype=np.float32) for _ in range(2))
+    bound, separation = (np.empty(k, np.float32), np.empty(k, np.float32)) if bounds else (None, None)
     geom = oracle_geometry(geom, oracle)
     if round_counts is None:
         # No round to decide: an empty ``action`` tells the kernel so.
@@ -467,7 +467,7 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None, bound
                 table, geom.normal, r[lo:hi], e[lo:hi],
                 *constants, *scalars, bad_e[lo:hi], bad_r[lo:hi], cubature[lo:hi], n_leaves, radius64, child_ptr,
                 action[lo:hi] if action.size else action, counts[lo // size if size else 0],
-                bound[lo:hi] if bounds else None, separation[lo:hi] if bounds else None,
+                None if bound is None else bound[lo:hi], None if bound is None else separation[lo:hi],
             )  # fmt: skip
 
         compiled.parallel_map(part, k, size)

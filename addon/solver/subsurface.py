@@ -498,10 +498,12 @@ class SubsurfaceSolver:
         t0 = time.perf_counter()
         is_leaf = self.tree.is_leaf
         single = lk.oracle_geometry(self.geom, self.oracle)
-        moves = self._history.moves(self.geom, self.material) if proof else None
-        # The single-precision rounding of the positions and of their
-        # shifts, for each of the coordinates a link's motion sums.
-        slack = 16.0 * 2.0**-24 * float(np.abs(self.geom.centroid).max(initial=0.0) + self.geom.radius.max(initial=0.0))
+        if proof:
+            moves = self._history.moves(self.geom, self.material)
+            # The single-precision rounding of the positions and of their
+            # shifts, for each of the coordinates a link's motion sums.
+            extent = np.abs(self.geom.centroid).max(initial=0.0) + self.geom.radius.max(initial=0.0)
+            slack = 16.0 * 2.0**-24 * float(extent)
         restart, switch, switch_cubature, tested = [], [], [], 0
         for p, redo in zip(parts, stale, strict=True):
             head = redo[: p.bounds[4]]  # near links stay near
