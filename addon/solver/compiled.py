@@ -1968,22 +1968,90 @@ def epoch_count(epoch, dead, count):
 
 
 @_jit
-def renumber_epochs(epoch, dead, renumber):
-    """``links.History.compact``: epochs through ``renumber`` in place, dead links' 0."""
-    for i in range(epoch.shape[0]):
+def renumber_epochs(epoch, dead, renumber, lo, hi):
+    """``links.History.compact``: epochs [lo, hi) through ``renumber`` in
+    place, dead links' 0."""
+    for i in range(lo, hi):
         epoch[i] = 0 if dead[i] else renumber[epoch[i]]
 
 
 @_jit
-def scatter_columns(store, at, values):
-    """``store[:, :, at] = values`` for ``store`` (c, 3, k) and ``values``
-    (c, 3, j), ``at`` ascending: row by row, so that the writes of a pass
-    go up one row (a pose's scatters, measured: 11-13 ms row by row, 31-32
-    link by link, whose 21 rows are written at once, 50 by numpy)."""
+def _true_at(mask, lo, hi, out, at):
+    """Indices of ``mask``'s true entries in [lo, hi) into ``out[at:]``."""
+    for i in range(lo, hi):
+        if mask[i]:
+            out[at] = i
+            at += 1
+
+
+@_jit
+def _take(source, index, out, lo, hi):
+    """``out[lo:hi] = source[index[lo:hi]]``."""
+    for i in range(lo, hi):
+        out[i] = source[index[i]]
+
+
+def flatnonzero(mask):
+    """``np.flatnonzero`` of ``mask`` (k,) bool, on all cores: a pose's
+    stale links, 5.4M entries, took numpy 2.7 ms, several times a solve."""
+    if not ENABLED:
+        return np.flatnonzero(mask)
+    n = mask.shape[0]
+    size = piece_size(n, 1 << 20)
+    at = np.zeros(-(-n // size) + 1, np.int64)
+    at[1:] = np.cumsum([np.count_nonzero(mask[lo : lo + size]) for lo in range(0, n, size)])
+    out = np.empty(at[-1], np.int64)
+    parallel_map(lambda lo, hi: _true_at(mask, lo, hi, out, at[lo // size]), n, size)
+    return out
+
+
+def take(source, index):
+    """``source[index]`` for int64 (k,) ``source`` and ``index`` (j,), on
+    all cores (numpy: 2.2 ms for a pose's 0.7M stale links)."""
+    if not ENABLED:
+        return source[index]
+    out = np.empty(index.shape[0], source.dtype)
+    parallel_map(lambda lo, hi: _take(source, index, out, lo, hi), index.shape[0])
+    return out
+
+
+def scatter(store, at, values):
+    """``store[:, :, at] = values`` (``scatter_columns``), on all cores."""
+    if not ENABLED:
+        store[:, :, at] = values
+        return
+    parallel_map(lambda lo, hi: scatter_columns(store, at, values, lo, hi), at.shape[0])
+
+
+@_jit
+def oldest_links(epoch, dead, recv, emit, same, now, stale, lo, hi):
+    """``subsurface._turnover`` for links [lo, hi)."""
+    for i in range(lo, hi):
+        if epoch[i] == 0 and not dead[i]:
+            if same[recv[i]] and same[emit[i]]:
+                epoch[i] = now
+            else:
+                stale[i] = True
+
+
+@_jit
+def stale_links(score, dead, limit, out, lo, hi):
+    """``out[lo:hi] = ~dead & (score > limit)`` over [lo, hi)."""
+    for i in range(lo, hi):
+        out[i] = score[i] > limit and not dead[i]
+
+
+@_jit
+def scatter_columns(store, at, values, lo, hi):
+    """``store[:, :, at[lo:hi]] = values[:, :, lo:hi]`` for ``store`` (c, 3,
+    k) and ``values`` (c, 3, j), ``at`` ascending: row by row, so that the
+    writes of a pass go up one row (a pose's scatters, measured: 11-13 ms
+    row by row, 31-32 link by link, whose 21 rows are written at once, 50 by
+    numpy)."""
     for q in range(store.shape[0]):
         for ch in range(3):
             row, source = store[q, ch], values[q, ch]
-            for i in range(at.shape[0]):
+            for i in range(lo, hi):
                 row[at[i]] = source[i]
 
 
@@ -2227,6 +2295,30 @@ def node_geometry(sums, leaf, leaf_lo, leaf_hi, first, last, area, centroid, nor
                 turn2 = max(turn2, keep[t] * ((ln0[t] - k0) ** 2 + (ln1[t] - k1) ** 2 + (ln2[t] - k2) ** 2))
             radius[n] = far
             spread[n] = math.sqrt(turn2)
+
+
+@_jit_exact
+def face_geometry(v, faces, degenerate_area, area, centroid, normal, degenerate, first, last):
+    """``mesh.face_geometry`` for triangles [first, last): the same
+    operations in the same order."""
+    for t in range(first, last):
+        a, b, c = faces[t, 0], faces[t, 1], faces[t, 2]
+        abx, aby, abz = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+        acx, acy, acz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+        bcx, bcy, bcz = v[c, 0] - v[b, 0], v[c, 1] - v[b, 1], v[c, 2] - v[b, 2]
+        nx, ny, nz = aby * acz - abz * acy, abz * acx - abx * acz, abx * acy - aby * acx
+        area2 = math.sqrt(nx * nx + ny * ny + nz * nz)
+        edge2 = max(max(abx * abx + aby * aby + abz * abz, acx * acx + acy * acy + acz * acz),
+                    bcx * bcx + bcy * bcy + bcz * bcz)  # fmt: skip
+        bad = not area2 > degenerate_area * edge2
+        degenerate[t] = bad
+        area[t] = 0.5 * area2
+        if bad:
+            normal[t, 0], normal[t, 1], normal[t, 2] = 0.0, 0.0, 0.0
+        else:
+            normal[t, 0], normal[t, 1], normal[t, 2] = nx / area2, ny / area2, nz / area2
+        for k in range(3):
+            centroid[t, k] = (v[a, k] + v[b, k] + v[c, k]) / 3.0
 
 
 @_jit_exact

@@ -923,7 +923,8 @@ class History:
         for p in parts:
             # Dead links' rows may be gone: they take row 0 (and count for nothing).
             if compiled.ENABLED:
-                compiled.renumber_epochs(p.epoch, p.dead, renumber)
+                compiled.parallel_map(lambda lo, hi, p=p: compiled.renumber_epochs(p.epoch, p.dead, renumber, lo, hi),
+                                      p.epoch.shape[0], compiled.piece_size(p.epoch.shape[0], 1 << 20))  # fmt: skip
             else:
                 p.epoch = np.where(p.dead, 0, renumber[p.epoch]).astype(np.uint8)
         # Rows move down in place, only those after the first dropped one
@@ -1059,7 +1060,7 @@ def link_staleness(
                 hist_corners, body, slack, z_r, z_v, sigma, float(limit), exact, score[lo:hi],
             ))  # fmt: skip
 
-        compiled.parallel_map(part, r.shape[0], 1 << 18)
+        compiled.parallel_map(part, r.shape[0], 1 << 16)
         return score, sum(decided)
     score = staleness(geom, motion, reach, r, e, epoch, material, limit)
     k = np.flatnonzero(score > limit)
@@ -1189,7 +1190,7 @@ def turn_gradients(links, now, then, moved, body=None, rotation=None):
         def part(lo, hi):
             compiled.turn_gradients(r, e, dead, moved, now, then, MIN_FRAME_SINE, body, rotation, coef, bad, lo, hi)
 
-        compiled.parallel_map(part, kc, 1 << 18)
+        compiled.parallel_map(part, kc, 1 << 15)
         return bad
     k = np.flatnonzero(~dead & (moved[r] | moved[e]))
     if body.size:

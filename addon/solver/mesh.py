@@ -5,6 +5,8 @@ and face-to-vertex averaging.
 
 import numpy as np
 
+from . import compiled
+
 # A face whose doubled area is below this times its squared longest edge has
 # no usable normal: it emits nothing and receives its neighbours' average.
 DEGENERATE_AREA = 1e-12
@@ -59,6 +61,13 @@ def face_geometry(vertices, faces):
         degenerate faces.
     degenerate : (F,) bool
     """
+    if compiled.ENABLED:
+        vertices, faces = np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
+        F = faces.shape[0]
+        area, centroid, normal, degenerate = np.empty(F), np.empty((F, 3)), np.empty((F, 3)), np.empty(F, bool)
+        out = (area, centroid, normal, degenerate)
+        compiled.parallel_map(lambda lo, hi: compiled.face_geometry(vertices, faces, DEGENERATE_AREA, *out, lo, hi), F)
+        return out
     # Coordinate rows (3, F) rather than (F, 3, 3): 3-5x faster on large
     # meshes; rows by ``np.take``, 5x faster here than indexing by an array.
     a, b, c = (np.take(vertices, faces[:, j], axis=0).T for j in range(3))

@@ -230,7 +230,7 @@ class SubsurfaceSolver:
             n_dead = np.count_nonzero(links.dead[lo:hi])
             whole = redo is None or cuts[run + 1] - cuts[run] == hi - lo - n_dead
             idx = slice(lo, hi) if whole else redo[cuts[run] : cuts[run + 1]]
-            r, e = links.recv[idx], links.emit[idx]
+            r, e = _ends(links, idx)
             if r.size == 0:
                 continue
             t = time.perf_counter()
@@ -252,10 +252,7 @@ class SubsurfaceSolver:
                 args = (self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, run < 2)
                 out = lk.far_coefficients(*args, out, dead)
             if not whole:
-                if compiled.ENABLED:
-                    compiled.scatter_columns(store, at, out)
-                else:
-                    store[:, :, at] = out
+                compiled.scatter(store, at, out)
             elif n_dead and run == 4:
                 links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
             seconds[run == 4] += time.perf_counter() - t
@@ -372,7 +369,7 @@ class SubsurfaceSolver:
         if score is None:
             stale = [~p.dead for p in parts]
         else:
-            stale = [~p.dead & (sc > limit) for p, sc in zip(parts, score, strict=True)]
+            stale = [_stale(p.dead, sc, limit) for p, sc in zip(parts, score, strict=True)]
         n_stale = sum(int(np.count_nonzero(m)) for m in stale)
         # Without a budget every stale link is recomputed, deferred ones included.
         self._deferred = 0
@@ -390,10 +387,7 @@ class SubsurfaceSolver:
             # this update's row; the others are recomputed whatever the
             # budget; and the oldest row goes.
             for p, m in zip(parts, stale, strict=True):
-                oldest = ~p.dead & (p.epoch == 0)
-                keep = oldest & same[p.recv] & same[p.emit]
-                p.epoch[keep] = now
-                m |= oldest & ~keep
+                _turnover(p, m, same, now)
         kept = self._relink_stale(parts, stale, now, proof=score is None)
         history.compact(kept)
         if self._deferred:
@@ -527,9 +521,9 @@ class SubsurfaceSolver:
             # rather than gathered (two gathers took 5% of such an update).
             dense = 2 * n_test > head.size
             if not dense and idx is None:
-                idx = np.flatnonzero(head)
+                idx = compiled.flatnonzero(head)
             tested += head.size if dense else n_test
-            r, e = (p.recv[: head.size], p.emit[: head.size]) if dense else (p.recv[idx], p.emit[idx])
+            r, e = _ends(p, slice(0, head.size) if dense else idx)
             bad_e, bad_r, cubature, *bounds = lk.link_badness(
                 single, is_leaf, r, e, self.material, self.oracle, bounds=keep
             )
@@ -563,7 +557,7 @@ class SubsurfaceSolver:
             n_redo = int(np.count_nonzero(redo))
             # Every live link (a whole-mesh deformation) at once, without
             # their indices; dead links' epochs count for nothing.
-            todo = None if n_redo == p.count else np.flatnonzero(redo)
+            todo = None if n_redo == p.count else compiled.flatnonzero(redo)
             seconds = np.add(seconds, self._coefficients(p, todo))
             p.epoch[slice(None) if todo is None else todo] = now
             recomputed += n_redo
@@ -794,6 +788,9 @@ def warm_up():
                     s.update_geometry(cap)
                     s.face_radiosity(E)
                     lk.concatenate(s._links)
+            # A full history's turnover, which takes many updates to reach.
+            one, none = np.zeros(1, np.int64), np.zeros(1, bool)
+            compiled.oldest_links(np.zeros(1, np.uint8), none, one, one, none, 0, none.copy(), 0, 1)
             lights = [Light("POINT", np.ones(3), position=np.array([200.0, 0.0, 0.0])), Light("SUN", np.ones(3))]
             face_irradiance(v, f, lights, None, 1.3)
         except Exception as exc:
@@ -810,6 +807,37 @@ def _merge(parts):
         return [lk.concatenate(parts)]
     big = int(np.argmax(size))
     return [parts[big], lk.concatenate(parts[:big] + parts[big + 1 :])]
+
+
+def _ends(links, idx):
+    """Receivers and emitters of ``links``' links ``idx`` (a slice, or
+    indices on all cores)."""
+    if isinstance(idx, slice):
+        return links.recv[idx], links.emit[idx]
+    return compiled.take(links.recv, idx), compiled.take(links.emit, idx)
+
+
+def _turnover(links, stale, same, now):
+    """The oldest live links (epoch 0) of ``links`` whose ends are both
+    ``same`` (n,) bool move to epoch ``now``; the others become ``stale``
+    (k,) bool (on all cores)."""
+    if compiled.ENABLED:
+        args = (links.epoch, links.dead, links.recv, links.emit, same, now, stale)
+        compiled.parallel_map(lambda lo, hi: compiled.oldest_links(*args, lo, hi), stale.shape[0])
+        return
+    oldest = ~links.dead & (links.epoch == 0)
+    keep = oldest & same[links.recv] & same[links.emit]
+    links.epoch[keep] = now
+    stale |= oldest & ~keep
+
+
+def _stale(dead, score, limit):
+    """``~dead & (score > limit)``: the stale links (k,) bool, on all cores."""
+    if not compiled.ENABLED:
+        return ~dead & (score > limit)
+    out = np.empty(dead.shape[0], bool)
+    compiled.parallel_map(lambda lo, hi: compiled.stale_links(score, dead, limit, out, lo, hi), dead.shape[0])
+    return out
 
 
 def _budget(stale, ranked, budget):

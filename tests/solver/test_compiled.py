@@ -447,6 +447,65 @@ def test_retest_and_history_moves_match(monkeypatch):
         assert np.all(after[0][~still] > saved[0][~still]) and np.all(after[1][~still] < saved[1][~still])
 
 
+def test_face_geometry_matches(monkeypatch):
+    """Areas, centroids, normals and the degenerate mask, bitwise, with a
+    face on a repeated vertex and one on two coincident vertices among them."""
+    from addon.solver.mesh import face_geometry
+
+    v, f = ball(3)
+    f, v = f.copy(), v.copy()
+    f[5] = [1, 1, 2]
+    v[f[7, 0]] = v[f[7, 1]]
+    a, b = both(monkeypatch, face_geometry, v, f)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert a[3][5] and a[3][7] and np.count_nonzero(a[3]) == 2 and not np.any(a[2][a[3]])
+
+
+def test_link_masks_indices_and_turnover_match(monkeypatch):
+    """The bookkeeping of an incremental update on all cores (in pieces on
+    two threads) against numpy: indices of a mask, gathers and scatters by
+    indices, the stale mask, and a full history's turnover of the oldest
+    links."""
+    import addon.solver.subsurface as subsurface
+
+    monkeypatch.setattr(compiled, "THREADS", 2)
+    monkeypatch.setattr(compiled, "piece_size", lambda n, chunk=None: max(1, -(-n // 3)))
+    rng = np.random.default_rng(4)
+    k, n = 10_007, 500
+    for mask in (rng.random(k) < 0.2, np.zeros(k, bool), np.ones(k, bool)):
+        a, b = both(monkeypatch, compiled.flatnonzero, mask)
+        assert a.dtype == np.int64 and np.array_equal(a, b) and np.array_equal(a, np.flatnonzero(mask))
+    source, index = rng.integers(0, n, k), np.flatnonzero(rng.random(k) < 0.3)
+    a, b = both(monkeypatch, compiled.take, source, index)
+    assert np.array_equal(a, source[index]) and np.array_equal(b, source[index])
+    values = rng.normal(size=(7, 3, index.size)).astype(np.float32)
+    stores = [np.zeros((7, 3, k), np.float32) for _ in range(2)]
+    each = iter(stores)
+    both(monkeypatch, lambda: compiled.scatter(next(each), index, values))
+    expected = np.zeros((7, 3, k), np.float32)
+    expected[:, :, index] = values
+    assert all(np.array_equal(store, expected) for store in stores)
+    score, dead = rng.random(k), rng.random(k) < 0.1
+    a, b = both(monkeypatch, subsurface._stale, dead, score, 0.5)
+    assert np.array_equal(a, ~dead & (score > 0.5)) and np.array_equal(a, b)
+
+    def turnover():
+        links = lk.Links.__new__(lk.Links)
+        links.epoch, links.dead = np.where(rng.random(k) < 0.4, 0, 2).astype(np.uint8), dead.copy()
+        links.recv, links.emit = rng.integers(0, n, k), rng.integers(0, n, k)
+        stale = rng.random(k) < 0.1
+        subsurface._turnover(links, stale, rng.random(n) < 0.7, 3)
+        return links.epoch, stale
+
+    rng_state = rng.bit_generator.state
+    a = turnover()
+    rng.bit_generator.state = rng_state
+    monkeypatch.setattr(compiled, "ENABLED", False)
+    b = turnover()
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert 0 < np.count_nonzero(a[0] == 3) < np.count_nonzero(a[0] != 2)
+
+
 def test_push_down_matches(monkeypatch, scene):
     _, _, tree, g = scene
     acc = np.random.default_rng(1).normal(size=(tree.n_nodes, 7, 3))
@@ -564,7 +623,8 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
             "form_factor", "gather", "push_down", "staleness", "turn_gradients", "face_frames", "point_scale",
             "project_perspective", "rasterize_depth", "shadow_visibility", "light_sum", "pull_up",
             "scatter_columns", "rigid_bodies", "epoch_count", "changed_links", "priority", "merge_count",
-            "merge_write"]  # fmt: skip
+            "merge_write", "stale_links", "oldest_links", "renumber_epochs", "_true_at", "_take",
+            "face_geometry"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
