@@ -648,21 +648,24 @@ def pull_up(order, area, leaf_lo, leaf_hi, E, out):
 
 
 @_jit
-def emitter_table(order, area, x, centroid, leaf_lo, leaf_hi, n_leaves, E, E_node, inv_peak, out):
-    """``evaluate.emitter_table`` into ``out`` (n, 16) float32: the first
-    moments through the same prefix sums as ``evaluate.irradiance_moments``,
-    in the same order, and the table's other columns, in one pass."""
-    L = order.shape[0]
-    cum = np.empty((L + 1, 3, 4))
+def emitter_sums(order, area, x, E, cum):
+    """``emitter_table``'s prefix sums ``cum`` (L + 1, 3, 4) over the leaves,
+    as ``evaluate.irradiance_moments`` makes them, in the same order."""
     cum[0] = 0.0
-    for i in range(L):
+    for i in range(order.shape[0]):
         a, f = area[i], order[i]
         for ch in range(3):
             ea = E[f, ch] * a
             cum[i + 1, ch, 0] = cum[i, ch, 0] + ea
             for j in range(3):
                 cum[i + 1, ch, j + 1] = cum[i, ch, j + 1] + ea * x[i, j]
-    for node in range(out.shape[0]):
+
+
+@_jit
+def emitter_table(cum, area, x, centroid, leaf_lo, leaf_hi, n_leaves, E_node, inv_peak, out, first, last):
+    """``evaluate.emitter_table`` of nodes [first, last) into ``out`` (n, 16)
+    float32, from the prefix sums of ``emitter_sums``."""
+    for node in range(first, last):
         lo, hi, a = leaf_lo[node], leaf_hi[node], area[node]
         out[node, 3] = 0.0
         for j in range(3):

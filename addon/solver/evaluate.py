@@ -59,8 +59,10 @@ def emitter_table(tree, geom, E, E_node, peak):
     if compiled.ENABLED:
         x = geom.centroid - geom.centroid[tree.root]
         E = np.ascontiguousarray(E, np.float64)
-        args = (tree.order, geom.area, x, geom.centroid, tree.leaf_lo, tree.leaf_hi, tree.n_leaves, E, E_node)
-        compiled.emitter_table(*args, 1.0 / peak, out)
+        cum = np.empty((tree.n_leaves + 1, 3, 4))
+        compiled.emitter_sums(tree.order, geom.area, x, E, cum)
+        args = (cum, geom.area, x, geom.centroid, tree.leaf_lo, tree.leaf_hi, tree.n_leaves, E_node, 1.0 / peak, out)
+        compiled.parallel_map(lambda lo, hi: compiled.emitter_table(*args, lo, hi), len(geom.area))
         return out
     out[:, :3], out[:, 4:7] = E_node / peak, geom.centroid
     out[:, 7:] = irradiance_moments(tree, geom, E).reshape(-1, 9) / peak

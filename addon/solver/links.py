@@ -1060,7 +1060,7 @@ def link_staleness(
                 hist_corners, body, slack, z_r, z_v, sigma, float(limit), exact, score[lo:hi],
             ))  # fmt: skip
 
-        compiled.parallel_map(part, r.shape[0], 1 << 16)
+        compiled.parallel_map(part, r.shape[0], compiled.piece_size(r.shape[0], 1 << 16))
         return score, sum(decided)
     score = staleness(geom, motion, reach, r, e, epoch, material, limit)
     k = np.flatnonzero(score > limit)
@@ -1190,7 +1190,7 @@ def turn_gradients(links, now, then, moved, body=None, rotation=None):
         def part(lo, hi):
             compiled.turn_gradients(r, e, dead, moved, now, then, MIN_FRAME_SINE, body, rotation, coef, bad, lo, hi)
 
-        compiled.parallel_map(part, kc, 1 << 15)
+        compiled.parallel_map(part, kc, compiled.piece_size(kc))
         return bad
     k = np.flatnonzero(~dead & (moved[r] | moved[e]))
     if body.size:

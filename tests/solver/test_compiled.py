@@ -262,11 +262,14 @@ def test_gather_matches(monkeypatch, c):
 
 
 def test_emitter_table_matches(monkeypatch):
-    """Means, centroids and first moments, under a random light."""
+    """Means, centroids and first moments, under a random light (the nodes
+    in pieces on two threads)."""
     v, f = ball(3)
     s = SubsurfaceSolver(v, f, MARBLE)
     E = np.random.default_rng(5).random((len(f), 3))
     E_node = pull_up(s.tree, s.geom, E)
+    monkeypatch.setattr(compiled, "THREADS", 2)
+    monkeypatch.setattr(compiled, "piece_size", lambda n, chunk=None: max(1, -(-n // 3)))
     a, b = both(monkeypatch, emitter_table, s.tree, s.geom, E, E_node, 2.0)
     assert np.abs(b[s.tree.n_leaves :, 7:]).max() > 0.1
     np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6 * np.abs(b).max())
@@ -624,7 +627,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
             "project_perspective", "rasterize_depth", "shadow_visibility", "light_sum", "pull_up",
             "scatter_columns", "rigid_bodies", "epoch_count", "changed_links", "priority", "merge_count",
             "merge_write", "stale_links", "oldest_links", "renumber_epochs", "_true_at", "_take",
-            "face_geometry"]  # fmt: skip
+            "face_geometry", "emitter_sums", "emitter_table"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
