@@ -2301,6 +2301,16 @@ def node_geometry(sums, leaf, leaf_lo, leaf_hi, first, last, area, centroid, nor
 
 
 @_jit_exact
+def take_columns(rows, index, out, first, last):
+    """``out[first:last] = rows[:, index[first:last]].T``: points (m, c)
+    from coordinate rows (c, n)."""
+    for i in range(first, last):
+        k = index[i]
+        for c in range(rows.shape[0]):
+            out[i, c] = rows[c, k]
+
+
+@_jit_exact
 def face_geometry(v, faces, degenerate_area, area, centroid, normal, degenerate, first, last):
     """``mesh.face_geometry`` for triangles [first, last): the same
     operations in the same order."""

@@ -584,6 +584,18 @@ def visibility_point(points, normals, vertices, faces, position, resolution=DEFA
     return vis
 
 
+def _rows_at(a, index):
+    """``a[index]`` (m, 3) of ``a`` (F, 3), on all cores: the lit faces'
+    centroids and normals, which ``_face_frames`` gives as views of (3, F)
+    rows (numpy's row gather from them took 0.38 ms each for 31K of 63K
+    faces)."""
+    if not compiled.ENABLED:
+        return a[index]
+    rows, out = np.ascontiguousarray(a.T), np.empty((index.shape[0], a.shape[1]))
+    compiled.parallel_map(lambda lo, hi: compiled.take_columns(rows, index, out, lo, hi), index.shape[0])
+    return out
+
+
 def _face_frames(vertices, faces):
     """Centroids (F, 3), unit normals (F, 3) and a mask (F,) of triangles with
     a usable normal (``mesh.DEGENERATE_AREA``, against the two edges from
@@ -656,10 +668,11 @@ def face_irradiance(vertices, faces, lights, environment=None, eta=None, shadow_
         if light.use_shadow and shadow_resolution > 0:
             lit = np.flatnonzero(scale > 0)
             if lit.size:
+                points, normals = _rows_at(p, lit), _rows_at(n, lit)
                 if light.kind == "SUN":
-                    v = visibility_directional(p[lit], n[lit], vertices, faces, light.direction, shadow_resolution)
+                    v = visibility_directional(points, normals, vertices, faces, light.direction, shadow_resolution)
                 else:
-                    v = visibility_point(p[lit], n[lit], vertices, faces, light.position, shadow_resolution)
+                    v = visibility_point(points, normals, vertices, faces, light.position, shadow_resolution)
                 scale[lit] *= v
     colors = np.array([light.color for light in lights], dtype=np.float64).reshape(-1, 3)
     if compiled.ENABLED:
