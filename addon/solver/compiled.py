@@ -2301,13 +2301,12 @@ def node_geometry(sums, leaf, leaf_lo, leaf_hi, first, last, area, centroid, nor
 
 
 @_jit_exact
-def take_columns(rows, index, out, first, last):
-    """``out[first:last] = rows[:, index[first:last]].T``: points (m, c)
-    from coordinate rows (c, n)."""
+def take_rows(source, index, out, first, last):
+    """``out[first:last] = source[index[first:last]]`` for rows (n, c)."""
     for i in range(first, last):
         k = index[i]
-        for c in range(rows.shape[0]):
-            out[i, c] = rows[c, k]
+        for c in range(source.shape[1]):
+            out[i, c] = source[k, c]
 
 
 @_jit_exact

@@ -586,23 +586,23 @@ def visibility_point(points, normals, vertices, faces, position, resolution=DEFA
 
 def _rows_at(a, index):
     """``a[index]`` (m, 3) of ``a`` (F, 3), on all cores: the lit faces'
-    centroids and normals, which ``_face_frames`` gives as views of (3, F)
-    rows (numpy's row gather from them took 0.38 ms each for 31K of 63K
-    faces)."""
+    centroids and normals (numpy's row gather took 0.38 ms each for 31K of
+    63K faces)."""
     if not compiled.ENABLED:
         return a[index]
-    rows, out = np.ascontiguousarray(a.T), np.empty((index.shape[0], a.shape[1]))
-    compiled.parallel_map(lambda lo, hi: compiled.take_columns(rows, index, out, lo, hi), index.shape[0])
+    a, out = np.ascontiguousarray(a, np.float64), np.empty((index.shape[0], a.shape[1]))
+    compiled.parallel_map(lambda lo, hi: compiled.take_rows(a, index, out, lo, hi), index.shape[0])
     return out
 
 
 def _face_frames(vertices, faces):
     """Centroids (F, 3), unit normals (F, 3) and a mask (F,) of triangles with
     a usable normal (``mesh.DEGENERATE_AREA``, against the two edges from
-    vertex 0). Centroids and normals are transposed views of contiguous
-    (3, F) rows: computed by rows, this takes a fifth of the time of
-    ``mesh.face_geometry`` on 63K triangles (strided (F, 3) columns made every
-    operation several times slower)."""
+    vertex 0). The kernel writes (F, 3) rows; the numpy code's are
+    transposed views of contiguous (3, F) rows: computed by rows, it takes a
+    fifth of the time of ``mesh.face_geometry``'s numpy code on 63K
+    triangles (strided (F, 3) columns made every operation several times
+    slower)."""
     if compiled.ENABLED:
         vertices, faces = np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces)
         F = len(faces)

@@ -627,7 +627,7 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
             "project_perspective", "rasterize_depth", "shadow_visibility", "light_sum", "pull_up",
             "scatter_columns", "rigid_bodies", "epoch_count", "changed_links", "priority", "merge_count",
             "merge_write", "stale_links", "oldest_links", "renumber_epochs", "_true_at", "_take",
-            "face_geometry", "emitter_sums", "emitter_table", "take_columns"]  # fmt: skip
+            "face_geometry", "emitter_sums", "emitter_table", "take_rows"]  # fmt: skip
     code = (
         "from addon.solver import compiled, warm_up\n"
         f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
