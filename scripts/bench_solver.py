@@ -25,6 +25,8 @@ sys.path.insert(0, str(ROOT))
 from benchdocs import write_section  # noqa: E402
 
 from addon.solver import Material, SubsurfaceSolver, brute_force_radiosity, compiled, warm_up  # noqa: E402
+from addon.solver import links as lk  # noqa: E402
+from addon.solver.form_factor import sample_sides  # noqa: E402
 from addon.solver.io_mesh import read_mesh, sphere  # noqa: E402
 from addon.solver.mesh import face_geometry  # noqa: E402
 
@@ -89,6 +91,24 @@ def reference(name, v, f, E, receivers, material=MARBLE, timed=True):
 def errors(B, R):
     e = np.abs(B - R) / R
     return float(np.sqrt(np.mean(e**2))), float(e.max())
+
+
+ELL = float(MARBLE.z_r.min())  # the mean free path 1/sigma_t', mm (its shortest channel)
+
+
+def near_solve(v, f, E, near_field, spacing):
+    """B, seconds and mean samples per near link of an on-the-fly solve with
+    near links by ``near_field`` (``SubsurfaceSolver.near_field``)."""
+    s = SubsurfaceSolver(v, f, MARBLE, mode="on-the-fly")
+    s.near_field, s.near_spacing = near_field, spacing
+    t = time.perf_counter()
+    B = s.face_radiosity(E)
+    seconds = time.perf_counter() - t
+    samples = 1.0
+    if spacing is not None:
+        *_, near, _ = lk.refine(s.tree, s.geom, s.material, s.oracle)
+        samples = float(np.mean(sample_sides(s._triangles_mm[s.tree.order[near[:, 1]]], spacing) ** 2))
+    return B, seconds, samples
 
 
 def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "incremental", "render")):
@@ -312,35 +332,49 @@ def main():
     out()
 
     # 3. Form factor against point sampling in the near field, by object scale (Table 5).
-    table5 = []
     if not args.quick:
         out("## Near field: form factor against point sampling, by object scale (spot, marble; Table 5)")
         out()
-        out("Same links; near links by the semi-analytic form factor or by one point sample at the centroid")
-        out("(the paper's Table 5 compares times at equal quality; here the links are the same and the error shows")
-        out("what the near field's integration is worth as the local response gains weight).")
+        out("On the fly, the same links; near links by the semi-analytic form factor or by point samples of the")
+        out("emitter triangle, each the centroid of one of n^2 equal sub-triangles, n = its longest edge over the")
+        out(f"spacing (rounded up): at the mean free path l = 1/sigma_t' ({ELL:.2f} mm for marble; the density of")
+        out("Jensen and Buhler's criterion), and at the coarsest of 8l, 4l, ... l/4 whose RMS and max errors are")
+        out("within 10% of the form factor's (equal error; '-' where none was, or a solve took over 60 s). Samples:")
+        out("the mean per near link. Speed-up: point sampling's time at equal error over the form factor's.")
         out()
-        out("| scale | on-the-fly ms (form factor) | RMS / max err | on-the-fly ms (point samples) | RMS / max err |")
-        out("|---|---|---|---|---|")
+        out("| scale | form factor ms | RMS / max err | samples at l: ms | samples | RMS / max err | "
+            "equal error: spacing | ms | samples | speed-up |")  # fmt: skip
+        out("|---|---|---|---|---|---|---|---|---|---|")
         v0, f = read_mesh(MODELS / "spot.obj")
         sub = np.sort(rng.choice(len(f), 300, replace=False))
+        warm = SubsurfaceSolver(*sphere(1, 5.0), MARBLE, mode="on-the-fly")
+        warm.near_field = "samples"
+        warm.face_radiosity(np.ones((32, 3)))
         for size in (50.0, 100.0, 200.0, 400.0, 800.0):
             v = scaled(v0, size)
             E = lighting(v, f)
             R, _ = reference(f"spot{size:g}", v, f, E, sub, timed=False)
-            res = []
-            for point in (False, True):
-                s = SubsurfaceSolver(v, f, MARBLE, mode="on-the-fly")
-                if point:
-                    s.near_field = "point"
-                t = time.perf_counter()
-                B = s.face_radiosity(E)
-                res.append((time.perf_counter() - t, *errors(B[sub], R)))
-            table5.append((size, res))
-            out(
-                f"| {size / 10:g} cm | {res[0][0] * 1e3:.0f} | {res[0][1]:.1e} / {res[0][2]:.1e} | "
-                f"{res[1][0] * 1e3:.0f} | {res[1][1]:.1e} / {res[1][2]:.1e} |"
-            )
+            ff = near_solve(v, f, E, "form factor", None)
+            ff_err = errors(ff[0][sub], R)
+            cells = [f"{size / 10:g} cm", f"{ff[1] * 1e3:.0f}", f"{ff_err[0]:.1e} / {ff_err[1]:.1e}"]
+            at_ell = near_solve(v, f, E, "samples", ELL)
+            e = errors(at_ell[0][sub], R)
+            cells += [f"{at_ell[1] * 1e3:.0f}", f"{at_ell[2]:.0f}", f"{e[0]:.1e} / {e[1]:.1e}"]
+            equal = None
+            for k in (8.0, 4.0, 2.0, 1.0, 0.5, 0.25):
+                res = at_ell if k == 1.0 else near_solve(v, f, E, "samples", k * ELL)
+                e = errors(res[0][sub], R)
+                if e[0] <= 1.1 * ff_err[0] and e[1] <= 1.1 * ff_err[1]:
+                    equal = (k, res)
+                    break
+                if res[1] > 60.0:
+                    break
+            if equal is None:
+                cells += ["-", "-", "-", "-"]
+            else:
+                k, res = equal
+                cells += [f"{k:g} l", f"{res[1] * 1e3:.0f}", f"{res[2]:.0f}", f"{res[1] / ff[1]:.1f}x"]
+            out("| " + " | ".join(cells) + " |")
         out()
 
     if args.write:

@@ -1612,6 +1612,64 @@ def form_factor(triangles, tri_index, points, point_index, normals, offset, z, s
 
 
 @_jit
+def sampled_form_factor(triangles, tri_index, points, point_index, normals, side, offset, z, sigma, scale,
+                        clearance, out):
+    """``form_factor.form_factor_samples`` into ``out`` (3, k) for the
+    pairs of ``compiled.form_factor``'s arguments; ``side`` (k,) the
+    sub-triangles per side of each pair's triangle (``sample_sides``). Per
+    pair, the samples' offsets from the receiver in one pass, then each
+    pole's distances, exponentials (``_exp_into``) and terms as loops over
+    the samples, which vectorise."""
+    k = tri_index.shape[0]
+    most = 1
+    for p in range(k):
+        most = max(most, side[p] * side[p])
+    ww, wN, wn = np.empty(most), np.empty(most), np.empty(most)
+    s, x, ex, bits = np.empty(most), np.empty(most), np.empty(most), np.empty((2, most), np.int64)
+    value = np.empty(6)
+    third = 1.0 / 3.0
+    for p in range(k):
+        t, i = tri_index[p], point_index[p]
+        a0, a1, a2 = triangles[t, 0, 0], triangles[t, 0, 1], triangles[t, 0, 2]
+        e0, e1, e2 = triangles[t, 1, 0] - a0, triangles[t, 1, 1] - a1, triangles[t, 1, 2] - a2
+        f0, f1, f2 = triangles[t, 2, 0] - a0, triangles[t, 2, 1] - a1, triangles[t, 2, 2] - a2
+        c0, c1, c2 = e1 * f2 - e2 * f1, e2 * f0 - e0 * f2, e0 * f1 - e1 * f0
+        area2 = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        inv_a = 1.0 / area2 if area2 > 0.0 else 0.0
+        m0, m1, m2 = c0 * inv_a, c1 * inv_a, c2 * inv_a
+        x0, x1, x2 = points[i, 0], points[i, 1], points[i, 2]
+        N0, N1, N2 = normals[i, 0], normals[i, 1], normals[i, 2]
+        Nn = N0 * m0 + N1 * m1 + N2 * m2
+        n = side[p]
+        step = 1.0 / n
+        q = 0
+        for j in range(n):
+            for ii in range(n - j):
+                for turn in range(2 if ii + j <= n - 2 else 1):
+                    u, v = (ii + third + turn * third) * step, (j + third + turn * third) * step
+                    w0, w1, w2 = a0 + u * e0 + v * f0 - x0, a1 + u * e1 + v * f1 - x1, a2 + u * e2 + v * f2 - x2
+                    ww[q] = w0 * w0 + w1 * w1 + w2 * w2
+                    wN[q] = w0 * N0 + w1 * N1 + w2 * N2
+                    wn[q] = w0 * m0 + w1 * m1 + w2 * m2
+                    q += 1
+        for pole in range(6):
+            c, zp, sg = offset[pole], z[pole], sigma[pole]
+            clear2 = (clearance * zp) ** 2
+            for j in range(q):
+                h = wn[j] - c * Nn
+                s[j] = math.sqrt(ww[j] - 2.0 * c * wN[j] + c * c + max(clear2 - h * h, 0.0))
+                x[j] = sg * s[j]
+            _exp_into(x, ex, bits, q)
+            total = 0.0
+            for j in range(q):
+                total += (1.0 + x[j]) * ex[j] / (s[j] * s[j] * s[j])
+            value[pole] = zp * total
+        weight = 0.5 * area2 / q
+        for ch in range(3):
+            out[ch, p] = scale[ch] * weight * (value[ch] + value[ch + 3])
+
+
+@_jit
 def _action(ri, ei, bad_e, bad_r, cubature, leaf_r, leaf_e, radius_r, radius_e, n_leaves):
     """A candidate's part in its refinement round: the run of ``links.RUNS``
     it joins (0-3 far, 4 near, for a leaf pair that fails), or, failing, 5

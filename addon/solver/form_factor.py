@@ -180,6 +180,17 @@ def compiled_form_factor(triangles, tri_index, points, point_index, normals, mat
     )  # fmt: skip
 
 
+def compiled_form_factor_samples(triangles, tri_index, points, point_index, normals, material, side, out):
+    """``form_factor_samples`` by ``compiled.sampled_form_factor`` into
+    ``out`` (3, k), as ``compiled_form_factor``; ``side`` (k,) from
+    ``sample_sides``."""
+    offset, z, sigma = pole_offsets(material)
+    return compiled.sampled_form_factor(
+        triangles, tri_index, points, point_index, normals, side, offset, z, sigma,
+        material.alpha_prime / (4.0 * np.pi), POLE_CLEARANCE, out,
+    )  # fmt: skip
+
+
 def _pole_integrals(tri, x, N, offset, z, sigma, tol):
     """Equation 8 for P poles per pair (six in ``form_factor``): (m, P) values
     of ``integral over A of z (1 + sigma s) e^{-sigma s} / s^3 dA``.
@@ -681,6 +692,74 @@ def form_factor_point(triangles, points, normals, material, mm_per_unit=1.0):
     triangles, points, normals, _ = _check_inputs(triangles, points, normals, mm_per_unit)
     area, n = _triangle_frames(triangles)
     return area[:, None] * R_d_inverse(triangles.mean(axis=1), n, points, normals, material)
+
+
+# Sub-triangles per side of ``form_factor_samples`` at most (65,536 samples).
+MAX_SIDE = 256
+
+
+def sample_sides(triangles, spacing):
+    """Sub-triangles per side (m,) int64 of each triangle (m, 3, 3), mm, for
+    samples ``spacing`` mm apart: its longest edge over the spacing, rounded
+    up, between 1 and ``MAX_SIDE``."""
+    edges = triangles - np.roll(triangles, 1, axis=1)
+    longest = np.sqrt((edges**2).sum(axis=2).max(axis=1))
+    return np.clip(np.ceil(longest / spacing), 1, MAX_SIDE).astype(np.int64)
+
+
+def _sub_centroids(n):
+    """Barycentric (u, v) (n^2, 2) of the centroids of a triangle's n^2
+    congruent sub-triangles (n per side): n(n+1)/2 upright, n(n-1)/2 inverted."""
+    i, j = np.triu_indices(n)
+    i, j = j - i, i  # all i + j <= n - 1
+    up = np.stack([i + 1.0 / 3.0, j + 1.0 / 3.0], axis=1)
+    down = up[i + j <= n - 2] + 1.0 / 3.0
+    return np.concatenate([up, down]) / n
+
+
+def form_factor_samples(triangles, points, normals, material, spacing, mm_per_unit=1.0):
+    """Point-sampled form factor at a uniform density: each triangle split
+    into n^2 congruent sub-triangles (n its longest edge over ``spacing``,
+    rounded up, at most ``MAX_SIDE``), each taking ``R_d`` at its centroid
+    times its area (the midpoint rule). Point sampling the surface at a
+    density, as Jensen and Buhler's hierarchy does, is what the paper's
+    Table 5 compares the form factor with; it converges to ``form_factor``
+    as the spacing shrinks, as O(spacing^2) away from the kernel's peak.
+
+    ``spacing`` : float, mm (not mesh units); ``inf`` takes one sample, at
+    the centroid (``form_factor_point``). Other parameters and the result
+    are those of ``form_factor``.
+    """
+    triangles, points, normals, _ = _check_inputs(triangles, points, normals, mm_per_unit)
+    spacing = float(spacing)
+    if not spacing > 0:
+        raise ValueError(f"spacing must be a positive number of millimetres (or inf), got {spacing}")
+    side = sample_sides(triangles, spacing)
+    m = triangles.shape[0]
+    if compiled.ENABLED:
+        every, out = np.arange(m), np.empty((3, m))
+
+        def part(lo, hi):
+            pairs = every[lo:hi]
+            compiled_form_factor_samples(triangles, pairs, points, pairs, normals, material, side[lo:hi], out[:, lo:hi])
+
+        compiled.parallel_map(part, m, 256)
+        return out.T
+    area, n_e = _triangle_frames(triangles)
+    F = np.zeros((m, 3))
+    for n in np.unique(side):
+        uv = _sub_centroids(int(n))
+        q, pairs = uv.shape[0], np.flatnonzero(side == n)
+        step = max(1, 65536 // q)
+        for chunk in (pairs[lo : lo + step] for lo in range(0, pairs.size, step)):
+            a, b, c = (triangles[chunk, None, k] for k in range(3))
+            y = a + uv[:, :1] * (b - a) + uv[:, 1:] * (c - a)
+            R = R_d_inverse(
+                y.reshape(-1, 3), np.repeat(n_e[chunk], q, axis=0), np.repeat(points[chunk], q, axis=0),
+                np.repeat(normals[chunk], q, axis=0), material,
+            )  # fmt: skip
+            F[chunk] = area[chunk, None] * R.reshape(-1, q, 3).mean(axis=1)
+    return F
 
 
 def form_factor_monte_carlo(triangles, points, normals, material, n_samples, mm_per_unit=1.0, rng=None):

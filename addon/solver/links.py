@@ -19,7 +19,13 @@ import numpy as np
 from . import compiled, rigid
 from .cubature import TRIANGLE_BARY, TRIANGLE_W
 from .dipole import POLE_CLEARANCE, pole_offsets, pole_term
-from .form_factor import compiled_form_factor, form_factor, form_factor_point
+from .form_factor import (
+    compiled_form_factor,
+    compiled_form_factor_samples,
+    form_factor,
+    form_factor_samples,
+    sample_sides,
+)
 
 # Links per block in coefficient computations.
 _BLOCK = 8192
@@ -801,20 +807,26 @@ def _sym_mul(M, v):
     )
 
 
-def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None, point=False):
+def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None, spacing=None):
     """Form factors (3, j) of near links: emitter leaf triangle at the receiver
-    leaf's centroid and normal (mm); written into ``out`` if given. With
-    ``point``, one plain point sample instead (``form_factor_point``, as the
-    paper's Table 5 compares)."""
+    leaf's centroid and normal (mm); written into ``out`` if given. With a
+    ``spacing`` (mm), point samples that far apart instead
+    (``form_factor_samples``; ``inf``: one, at the centroid, as
+    ``form_factor_point``), which the paper's Table 5 compares."""
     if out is None:
         out = np.empty((3, r.shape[0]))
-    if compiled.ENABLED and not point:
+    if compiled.ENABLED:
         t = np.take(tree.order, e)
+        side = None if spacing is None else sample_sides(np.take(triangles, t, axis=0), spacing)
 
         def part(lo, hi):
-            compiled_form_factor(
-                triangles, t[lo:hi], geom.centroid, r[lo:hi], geom.normal, material, tolerance, out[:, lo:hi]
-            )
+            if side is None:
+                compiled_form_factor(
+                    triangles, t[lo:hi], geom.centroid, r[lo:hi], geom.normal, material, tolerance, out[:, lo:hi]
+                )
+            else:
+                args = (triangles, t[lo:hi], geom.centroid, r[lo:hi], geom.normal, material, side[lo:hi])
+                compiled_form_factor_samples(*args, out[:, lo:hi])
 
         compiled.parallel_map(part, r.shape[0], compiled.CHUNK // 8)
         return out
@@ -823,7 +835,10 @@ def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None
         tri = triangles[np.take(tree.order, e[lo:hi])]
         x = np.take(geom.centroid, r[lo:hi], axis=0)
         N = _unit(np.take(geom.normal, r[lo:hi], axis=0))
-        F = form_factor_point(tri, x, N, material) if point else form_factor(tri, x, N, material, 1.0, tolerance)
+        if spacing is None:
+            F = form_factor(tri, x, N, material, 1.0, tolerance)
+        else:
+            F = form_factor_samples(tri, x, N, material, spacing)
         out[:, lo:hi] = F.T
 
     _for_blocks(block, r.shape[0], _BLOCK // 2)

@@ -100,10 +100,15 @@ class SubsurfaceSolver:
         changed or not, until none are left: an update's cost is bounded,
         and repeated solves settle on the unbudgeted answer (the paper's
         bound on form factors per frame).
-    near_field : {"form factor", "point"}
-        How near links are integrated: the semi-analytic form factor, or (for
-        comparison, as in the paper's Table 5) one point sample at the
-        emitter's centroid (``form_factor_point``).
+    near_field : {"form factor", "point", "samples"}
+        How near links are integrated: the semi-analytic form factor, or, for
+        comparison (the paper's Table 5), point samples of the emitter
+        triangle: one at its centroid (``form_factor_point``), or
+        ``near_spacing`` mm apart (``form_factor_samples``).
+    near_spacing : float or None
+        Millimetres between the samples of ``near_field = "samples"``; None:
+        the material's mean free path ``1 / sigma_t'`` (its shortest), as
+        dense as Jensen and Buhler's sampling criterion asks.
     """
 
     def __init__(
@@ -138,6 +143,7 @@ class SubsurfaceSolver:
         self.mode = mode
         self.update_budget = None
         self.near_field = "form factor"
+        self.near_spacing = None
         self.stats = {}
         t = time.perf_counter()
         vmm = self.vertices * mm_per_unit
@@ -243,8 +249,9 @@ class SubsurfaceSolver:
             # store's type (so the kernels see the types warm_up compiled).
             out = store[:, :, at] if whole else np.empty((store.shape[0], 3, r.size), dtype=store.dtype)
             if run == 4:
-                tol, point = self.oracle.form_factor_tolerance, self.near_field == "point"
-                args = (self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, out[0], point)
+                spacing = {"form factor": None, "point": np.inf, "samples": self._spacing()}[self.near_field]
+                tol = self.oracle.form_factor_tolerance
+                args = (self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, out[0], spacing)
                 out = lk.near_coefficients(*args)[None]
             else:
                 # A whole run's dead links come out zero, as ``Links.kill`` leaves them.
@@ -257,6 +264,10 @@ class SubsurfaceSolver:
                 links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
             seconds[run == 4] += time.perf_counter() - t
         return seconds
+
+    def _spacing(self):
+        """``near_spacing``, mm."""
+        return float(self.material.z_r.min()) if self.near_spacing is None else float(self.near_spacing)
 
     def _refine(self):
         t = time.perf_counter()

@@ -134,6 +134,17 @@ def test_form_factors_match(monkeypatch):
     assert np.median(np.abs(a[big] / b[big] - 1)) < 1e-5
 
 
+def test_sampled_form_factors_match(monkeypatch):
+    """``form_factor_samples``' kernel against its numpy code: the same
+    samples, summed in another order."""
+    from addon.solver.form_factor import form_factor_samples
+
+    tri, x, N = near_field(np.random.default_rng(6), 400, log10_diam=(-1, 1.3))
+    for spacing in (np.inf, 0.7, 0.15):
+        a, b = both(monkeypatch, lambda h=spacing: form_factor_samples(tri, x, N, MARBLE, h))
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-300)
+
+
 def test_plain_arithmetic_exponentials_logarithms_and_arctangents():
     """The vectorisable functions the oracle, the far coefficients and the
     series form use, against numpy's, over the ranges they meet and beyond:

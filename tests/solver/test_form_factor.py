@@ -10,6 +10,7 @@ from addon.solver.form_factor import (
     form_factor_midpoint,
     form_factor_monte_carlo,
     form_factor_point,
+    form_factor_samples,
 )
 from addon.solver.io_mesh import sphere
 
@@ -253,6 +254,24 @@ def test_estimates_converge_where_they_should():
     mid = relative_error(form_factor_midpoint(tri, near, UP[None], m), ref).max()
     ours = relative_error(form_factor(tri, near, UP[None], m), ref).max()
     assert mid < 0.5 and ours < mid / 100, (mid, ours)
+
+
+def test_point_samples_at_a_density_converge_to_the_form_factor():
+    """``form_factor_samples`` (the paper's Table 5 baseline): one sample at
+    a spacing beyond the triangle is ``form_factor_point``; denser samples
+    approach the converged value at second order (median error 9.8e-3, 2.3e-3
+    and 3.0e-4 at 1, 0.3 and 0.1 mm measured on these pairs, up to 20 mm)."""
+    m = Material.preset("marble")
+    tri, x, N = near_field(np.random.default_rng(3), 300, log10_diam=(-1, 1.3))
+    ref = form_factor(tri, x, N, m, tolerance=1e-8)
+    ok = ref > 1e-200
+    np.testing.assert_allclose(form_factor_samples(tri, x, N, m, 1e9), form_factor_point(tri, x, N, m), rtol=1e-12)
+    err = [np.median(relative_error(form_factor_samples(tri, x, N, m, h)[ok], ref[ok])) for h in (1.0, 0.3, 0.1)]
+    assert err[2] < 1e-3 and err[2] < err[1] / 4 < err[0] / 16, err
+    zero = np.zeros((1, 3, 3))
+    assert np.array_equal(form_factor_samples(zero, np.ones((1, 3)), UP[None], m, 0.1), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="spacing"):
+        form_factor_samples(tri, x, N, m, 0.0)
 
 
 @pytest.mark.parametrize(

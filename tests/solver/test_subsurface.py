@@ -572,6 +572,25 @@ def test_material_change_updates_every_coefficient():
     np.testing.assert_allclose(B, SubsurfaceSolver(v, f, Material.preset("skin1")).face_radiosity(E), rtol=1e-12)
 
 
+def test_near_links_by_point_samples_converge_to_the_form_factor():
+    """The paper's Table 5 baseline: near links by point samples of the
+    emitter (``near_field``); one at the centroid is far off on a ball 4 cm
+    across (its near pairs touch), samples at the mean free path within
+    3e-3 of the form factor's B, and twenty times denser closer still
+    (measured 9.8, 7.1e-4 and 2.1e-4)."""
+    v, f = ball(3, radius=20.0)
+    E = sun(v, f)
+    B = {}
+    for near_field, spacing in (("form factor", None), ("point", None), ("samples", None), ("samples", 0.05)):
+        s = SubsurfaceSolver(v, f, Material.preset("marble"), mode="render")
+        s.near_field, s.near_spacing = near_field, spacing
+        B[near_field, spacing] = s.face_radiosity(E)
+    ref = B["form factor", None]
+    err = {k: np.abs(b / ref - 1).max() for k, b in B.items()}
+    assert err["point", None] > 1.0, err
+    assert err["samples", 0.05] < err["samples", None] < 3e-3, err
+
+
 def test_vertex_radiosity_is_the_area_weighted_face_average():
     v, f = grid(4)
     s = SubsurfaceSolver(v, f, Material.preset("marble"))
