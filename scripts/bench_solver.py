@@ -93,6 +93,7 @@ def errors(B, R):
     return float(np.sqrt(np.mean(e**2))), float(e.max())
 
 
+FRAMES = 7  # timed frames of the wobble and of the pose
 ELL = float(MARBLE.z_r.min())  # the mean free path 1/sigma_t', mm (its shortest channel)
 
 
@@ -134,27 +135,29 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
     if "incremental" in modes:
         # The wobble's frames from the second on are timed, as the pose's
         # (the first after a link from scratch read 40-90 ms more at 32K:
-        # docs/design.md, Modes): the median of three, since one frame's
-        # time moved by up to 30% between runs.
+        # docs/design.md, Modes): the median of ``FRAMES``, since one
+        # frame's time moved by up to 30% between runs, and the median of
+        # three by up to 1.3x between the tables of one run.
         s = SubsurfaceSolver(w, f, material, mode="incremental", **kw)
         s.face_radiosity(E)
         s.update_geometry(w2)
         s.face_radiosity(E)
         times = []
-        for frame in (w3, wobble(v, 0.9), wobble(v, 1.2)):
+        for k in range(FRAMES):
             t = time.perf_counter()
-            s.update_geometry(frame)
+            s.update_geometry(w3 if k == 0 else wobble(v, 0.6 + 0.3 * k))
             B = s.face_radiosity(E)
             times.append(time.perf_counter() - t)
             out.setdefault("B_incremental", B)  # the third frame's, at w3
         out["incremental"] = float(np.median(times))
+        out["incremental_frames"] = times
         out["incremental_recomputed"] = s.stats["recomputed"] / max(s.stats["links"], 1)
-        # A pose: one end bends further each frame; the median of frames 2-4.
+        # A pose: one end bends further each frame; the median of frames 2 on.
         s = SubsurfaceSolver(v, f, material, mode="incremental", **kw)
         s.face_radiosity(E)
         times = []
-        for step in (1.0, 1.2, 1.4, 1.6):
-            s.update_geometry(bend(v, step))
+        for k in range(FRAMES + 1):
+            s.update_geometry(bend(v, 1.0 + 0.2 * k))
             t = time.perf_counter()
             s.face_radiosity(E)
             times.append(time.perf_counter() - t)
@@ -198,10 +201,10 @@ def main():
     out("## Hierarchical solver: marble, objects 10 cm across, default tolerance")
     out()
     out("Light: a sun plus 10% sky, per face. Errors of per-face B against `brute_force_radiosity` (all faces up")
-    out("to 8K triangles, else 300 random receivers). Incremental: frames 2-4 of a whole-mesh wobble (every")
-    out("vertex moves up to 0.5 mm), the median; incremental, pose: frames 2-4 of a bend of the mesh's last 15% along")
-    out("its longest axis (0.6 mm more at the tip each), the median; render: a new irradiance, the best of three;")
-    out("on the fly: the median of three solves.")
+    out(f"to 8K triangles, else 300 random receivers). Incremental: frames 2-{FRAMES + 1} of a whole-mesh wobble")
+    out(f"(every vertex moves up to 0.5 mm), the median; incremental, pose: frames 2-{FRAMES + 1} of a bend of the")
+    out("mesh's last 15% along its longest axis (0.6 mm more at the tip each), the median; render: a new")
+    out("irradiance, the best of three; on the fly: the median of three solves.")
     out("Memory: the link set, and the peak")
     out(f"traced by tracemalloc during an on-the-fly solve. Kernels: {kernels}, timed after a warm-up solve")
     out("(`warm_up`: compilation is not timed).")
@@ -212,7 +215,7 @@ def main():
         " links MB | peak MB | RMS err | max err | brute force s | speed-up |"
     )
     out("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    rows, chosen = [], {}
+    rows, chosen, wobbles = [], {}, []
     for name, v, f in cases:
         E = lighting(v, f)
         big = len(f) > 140_000
@@ -221,6 +224,8 @@ def main():
         receivers = np.arange(len(f)) if len(f) <= 8200 else np.sort(rng.choice(len(f), 300, replace=False))
         R, bf_full = reference(name, v, f, E, receivers)
         chosen[name] = receivers, R
+        if name == "sphere-32768":
+            wobbles.append((name, res["incremental_frames"]))
         rms, mx = errors(res["B"][receivers], R)
         st = res["stats"]
         rows.append(
@@ -253,6 +258,8 @@ def main():
         "Brute force: seconds for all faces (timed on 40 receivers in this run, scaled to all faces); speed-up:"
         " brute force over on-the-fly."
     )
+    for name, frames in wobbles:
+        out(f"The wobble's frames on {name}: {', '.join(f'{t * 1e3:.0f}' for t in frames)} ms.")
     out()
     spheres = [r for r in rows if r[0].startswith("sphere")]
     if len(spheres) >= 2:
