@@ -164,15 +164,21 @@ class Links:
             self.dead = np.zeros(self.recv.shape[0], dtype=bool)
         if self.epoch is None:
             self.epoch = np.zeros(self.recv.shape[0], dtype=np.uint8)
+        self._live = None
 
     @property
     def count(self):
-        """Live links."""
-        return self.recv.shape[0] - int(np.count_nonzero(self.dead))
+        """Live links (counted again only after ``kill``, which alone marks
+        links dead: a pass over a pose's 4.8M links took 0.3-0.5 ms, several
+        times a solve)."""
+        if self._live is None:
+            self._live = self.recv.shape[0] - int(np.count_nonzero(self.dead))
+        return self._live
 
     def kill(self, idx):
         """Drop links ``idx``: zero coefficients, marked dead."""
         self.dead[idx] = True
+        self._live = None
         kc = int(self.bounds[2])
         self.cluster_coef[:, :, idx[idx < kc]] = 0.0
         self.leaf_coef[:, idx[idx >= kc] - kc] = 0.0

@@ -509,14 +509,17 @@ class SubsurfaceSolver:
             # shifts, for each of the coordinates a link's motion sums.
             extent = np.abs(self.geom.centroid).max(initial=0.0) + self.geom.radius.max(initial=0.0)
             slack = 16.0 * 2.0**-24 * float(extent)
-        restart, switch, switch_cubature, tested = [], [], [], 0
+        restart, switch, switch_cubature, todos, tested = [], [], [], [], 0
         for p, redo in zip(parts, stale, strict=True):
             head = redo[: p.bounds[4]]  # near links stay near
             if proof and p.badness is not None:
                 idx = lk.retest(p, head, moves, self.material, slack)
                 n_test = idx.size
-            else:
+            elif proof:
                 idx, n_test = None, int(np.count_nonzero(head))
+            else:
+                idx = compiled.flatnonzero(head)
+                n_test = idx.size
             if not proof and n_test:
                 # Cheaper to drop than to keep for the tested links: the
                 # next whole-mesh update tests every link once.
@@ -550,6 +553,14 @@ class SubsurfaceSolver:
             restart.append(np.stack([r[fail], e[fail]], axis=1))
             switch.append(np.stack([r[~fail], e[~fail]], axis=1))
             switch_cubature.append(cubature[~fail])
+            # A scored update's links to recompute: the tested far links the
+            # oracle kept, then the stale near links (one pass over the near
+            # run, not another over the whole part).
+            todo = None
+            if not (proof or dense):
+                b = int(p.bounds[4])
+                todo = np.concatenate([np.delete(idx, changed), b + compiled.flatnonzero(redo[b:])])
+            todos.append(todo)
             changed = changed if dense else idx[changed]
             p.kill(changed)
             redo[changed] = False
@@ -564,11 +575,14 @@ class SubsurfaceSolver:
         t_refine = time.perf_counter() - t0
         seconds = [0.0, 0.0]
         recomputed = new.count
-        for p, redo in zip(parts, stale, strict=True):
-            n_redo = int(np.count_nonzero(redo))
+        for p, redo, todo in zip(parts, stale, todos, strict=True):
+            n_redo = int(np.count_nonzero(redo)) if todo is None else todo.size
             # Every live link (a whole-mesh deformation) at once, without
             # their indices; dead links' epochs count for nothing.
-            todo = None if n_redo == p.count else compiled.flatnonzero(redo)
+            if n_redo == p.count:
+                todo = None
+            elif todo is None:
+                todo = compiled.flatnonzero(redo)
             seconds = np.add(seconds, self._coefficients(p, todo))
             p.epoch[slice(None) if todo is None else todo] = now
             recomputed += n_redo
