@@ -249,7 +249,7 @@ class SubsurfaceSolver:
             # store's type (so the kernels see the types warm_up compiled).
             out = store[:, :, at] if whole else np.empty((store.shape[0], 3, r.size), dtype=store.dtype)
             if run == 4:
-                spacing = {"form factor": None, "point": np.inf, "samples": self._spacing()}[self.near_field]
+                spacing = self._spacing()
                 tol = self.oracle.form_factor_tolerance
                 args = (self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, out[0], spacing)
                 out = lk.near_coefficients(*args)[None]
@@ -266,8 +266,18 @@ class SubsurfaceSolver:
         return seconds
 
     def _spacing(self):
-        """``near_spacing``, mm."""
-        return float(self.material.z_r.min()) if self.near_spacing is None else float(self.near_spacing)
+        """The near links' sample spacing, mm, for ``near_field`` (None: the
+        form factor)."""
+        if self.near_field == "form factor":
+            return None
+        if self.near_field == "point":
+            return np.inf
+        if self.near_field != "samples":
+            raise ValueError(f"near_field must be 'form factor', 'point' or 'samples', got {self.near_field!r}")
+        spacing = float(self.material.z_r.min()) if self.near_spacing is None else float(self.near_spacing)
+        if not spacing > 0:
+            raise ValueError(f"near_spacing must be a positive number of millimetres, got {self.near_spacing!r}")
+        return spacing
 
     def _refine(self):
         t = time.perf_counter()

@@ -589,6 +589,11 @@ def test_near_links_by_point_samples_converge_to_the_form_factor():
     err = {k: np.abs(b / ref - 1).max() for k, b in B.items()}
     assert err["point", None] > 1.0, err
     assert err["samples", 0.05] < err["samples", None] < 3e-3, err
+    for near_field, spacing, match in (("sampels", None, "near_field"), ("samples", 0.0, "near_spacing")):
+        s = SubsurfaceSolver(v, f, Material.preset("marble"), mode="render")
+        s.near_field, s.near_spacing = near_field, spacing
+        with pytest.raises(ValueError, match=match):
+            s.face_radiosity(E)
 
 
 def test_vertex_radiosity_is_the_area_weighted_face_average():
