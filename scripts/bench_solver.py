@@ -35,6 +35,8 @@ CACHE = ROOT / ".cache"
 MARK_BEGIN = "<!-- bench_solver:begin -->"
 MARK_END = "<!-- bench_solver:end -->"
 MARBLE = Material.preset("marble")
+FRAMES = 7  # timed frames of the wobble and of the pose
+ELL = float(MARBLE.z_r.min())  # the mean free path 1/sigma_t', mm (its shortest channel)
 
 
 def scaled(v, size_mm=100.0):
@@ -93,18 +95,18 @@ def errors(B, R):
     return float(np.sqrt(np.mean(e**2))), float(e.max())
 
 
-FRAMES = 7  # timed frames of the wobble and of the pose
-ELL = float(MARBLE.z_r.min())  # the mean free path 1/sigma_t', mm (its shortest channel)
-
-
 def near_solve(v, f, E, near_field, spacing):
-    """B, seconds and mean samples per near link of an on-the-fly solve with
-    near links by ``near_field`` (``SubsurfaceSolver.near_field``)."""
+    """B, seconds (the median of three on-the-fly solves, or of those that
+    fit in 3 s) and mean samples per near link, with near links by
+    ``near_field`` (``SubsurfaceSolver.near_field``)."""
     s = SubsurfaceSolver(v, f, MARBLE, mode="on-the-fly")
     s.near_field, s.near_spacing = near_field, spacing
-    t = time.perf_counter()
-    B = s.face_radiosity(E)
-    seconds = time.perf_counter() - t
+    times = []
+    while len(times) < 3 and sum(times) < 3.0:
+        t = time.perf_counter()
+        B = s.face_radiosity(E)
+        times.append(time.perf_counter() - t)
+    seconds = float(np.median(times))
     samples = 1.0
     if spacing is not None:
         *_, near, _ = lk.refine(s.tree, s.geom, s.material, s.oracle)
@@ -347,7 +349,8 @@ def main():
         out(f"spacing (rounded up): at the mean free path l = 1/sigma_t' ({ELL:.2f} mm for marble; the density of")
         out("Jensen and Buhler's criterion), and at the coarsest of 8l, 4l, ... l/4 whose RMS and max errors are")
         out("within 10% of the form factor's (equal error; '-' where none was, or a solve took over 60 s). Samples:")
-        out("the mean per near link. Speed-up: point sampling's time at equal error over the form factor's.")
+        out("the mean per near link. Times: medians of three solves (one where a solve takes over 3 s). Speed-up:")
+        out("point sampling's time at equal error over the form factor's.")
         out()
         out("| scale | form factor ms | RMS / max err | samples at l: ms | samples | RMS / max err | "
             "equal error: spacing | ms | samples | speed-up |")  # fmt: skip
