@@ -575,9 +575,9 @@ def test_material_change_updates_every_coefficient():
 def test_near_links_by_point_samples_converge_to_the_form_factor():
     """The paper's Table 5 baseline: near links by point samples of the
     emitter (``near_field``); one at the centroid is far off on a ball 4 cm
-    across (its near pairs touch), samples at the mean free path within
-    3e-3 of the form factor's B, and twenty times denser closer still
-    (measured 9.8, 7.1e-4 and 2.1e-4)."""
+    across (its near pairs touch), samples at the mean free path (0.33 mm)
+    within 3e-3 of the form factor's B, and samples 0.05 mm apart closer
+    still (measured 9.8, 7.1e-4 and 2.1e-4). Bad settings raise."""
     v, f = ball(3, radius=20.0)
     E = sun(v, f)
     B = {}
