@@ -2067,12 +2067,15 @@ def flatnonzero(mask):
 
 
 def take(source, index):
-    """``source[index]`` for int64 (k,) ``source`` and ``index`` (j,), on
-    all cores (numpy: 2.2 ms for a pose's 0.7M stale links)."""
+    """``source[index]`` for ``source`` (k,) int64 or (k, c) float64 rows
+    and ``index`` (j,), on all cores (numpy: 2.2 ms for a pose's 0.7M stale
+    links' ends; 0.38 ms each for the centroids and normals of 31K lit
+    faces of 63K)."""
     if not ENABLED:
         return source[index]
-    out = np.empty(index.shape[0], source.dtype)
-    parallel_map(lambda lo, hi: _take(source, index, out, lo, hi), index.shape[0])
+    out = np.empty((index.shape[0], *source.shape[1:]), source.dtype)
+    kernel = _take if source.ndim == 1 else take_rows
+    parallel_map(lambda lo, hi: kernel(source, index, out, lo, hi), index.shape[0])
     return out
 
 

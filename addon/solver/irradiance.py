@@ -584,17 +584,6 @@ def visibility_point(points, normals, vertices, faces, position, resolution=DEFA
     return vis
 
 
-def _rows_at(a, index):
-    """``a[index]`` (m, 3) of ``a`` (F, 3), on all cores: the lit faces'
-    centroids and normals (numpy's row gather took 0.38 ms each for 31K of
-    63K faces)."""
-    if not compiled.ENABLED:
-        return a[index]
-    a, out = np.ascontiguousarray(a, np.float64), np.empty((index.shape[0], a.shape[1]))
-    compiled.parallel_map(lambda lo, hi: compiled.take_rows(a, index, out, lo, hi), index.shape[0])
-    return out
-
-
 def _face_frames(vertices, faces):
     """Centroids (F, 3), unit normals (F, 3) and a mask (F,) of triangles with
     a usable normal (``mesh.DEGENERATE_AREA``, against the two edges from
@@ -668,7 +657,7 @@ def face_irradiance(vertices, faces, lights, environment=None, eta=None, shadow_
         if light.use_shadow and shadow_resolution > 0:
             lit = np.flatnonzero(scale > 0)
             if lit.size:
-                points, normals = _rows_at(p, lit), _rows_at(n, lit)
+                points, normals = compiled.take(p, lit), compiled.take(n, lit)
                 if light.kind == "SUN":
                     v = visibility_directional(points, normals, vertices, faces, light.direction, shadow_resolution)
                 else:
