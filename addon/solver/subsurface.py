@@ -813,7 +813,9 @@ def warm_up():
             for mode in MODES:
                 s = SubsurfaceSolver(v, f, Material.preset("marble"), mode=mode)
                 s.face_radiosity(E)
-                for w in (cap, v * np.array([1.0, 1.0, 1.2])):
+                # A pose, then two whole-mesh deformations (the second re-tests
+                # links by the bounds the first kept: ``links.retest``).
+                for w in (cap, v * np.array([1.0, 1.0, 1.2]), v * np.array([1.0, 1.1, 1.3])):
                     s.update_geometry(w)
                     s.face_radiosity(E)
                 if mode == "incremental":

@@ -627,27 +627,54 @@ def test_shadow_map_rasterizer_matches(monkeypatch, perspective):
 
 def test_warm_up_compiles_every_kernel_a_solve_uses():
     """After ``warm_up`` (which an interactive Blender runs when the add-on
-    is enabled), in a fresh interpreter, the kernels of every mode have
-    machine code."""
+    is enabled), in a fresh interpreter, a sequence of solves on another
+    mesh in every mode (a pose, whole-mesh deformations frame after frame, a
+    budget, new irradiance, lights with shadows) adds machine code to no
+    kernel: no first solve waits for numba. (Counted by the kernels'
+    signatures, which a load from numba's disk cache adds too. A whole-mesh
+    deformation's second frame, ``links.retest``, once compiled during a
+    32K wobble's third frame: 1 s.)"""
     import subprocess
     import sys
     from pathlib import Path
 
-    used = ["link_badness", "round_write", "round_write_runs", "arrange", "far_coefficients",
-            "form_factor", "gather", "push_down", "staleness", "turn_gradients", "face_frames", "point_scale",
-            "project_perspective", "rasterize_depth", "shadow_visibility", "light_sum", "pull_up",
-            "scatter_columns", "rigid_bodies", "epoch_count", "changed_links", "priority", "merge_count",
-            "merge_write", "stale_links", "oldest_links", "renumber_epochs", "_true_at", "_take",
-            "face_geometry", "emitter_sums", "emitter_table", "take_rows"]  # fmt: skip
-    code = (
-        "from addon.solver import compiled, warm_up\n"
-        f"before = [bool(getattr(compiled, n).signatures) for n in {used!r}]\n"
-        "warm_up()\n"
-        f"print(any(before), all(getattr(compiled, n).signatures for n in {used!r}))\n"
-    )
+    code = """
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from addon.solver import Material, SubsurfaceSolver, compiled, warm_up
+from addon.solver.io_mesh import sphere
+from addon.solver.irradiance import Light, face_irradiance
+
+kernels = {n: k for n, k in vars(compiled).items() if isinstance(k, CPUDispatcher)}
+before = sum(len(k.signatures) for k in kernels.values())
+warm_up()
+after = {n: len(k.signatures) for n, k in kernels.items()}
+v, f = sphere(4, 50.0)
+E = np.ones((len(f), 3))
+E[: len(f) // 2] *= 0.3
+wobble = lambda t: v + 0.5 * np.sin((v - v.mean(0))[:, [1, 2, 0]] / 12.0 + t)
+pose = v.copy()
+pose[v[:, 2] > 35.0, 0] += 2.0
+for mode in ("render", "incremental", "on-the-fly"):
+    s = SubsurfaceSolver(v, f, Material.preset("skin1"), mode=mode)
+    for w in (pose, wobble(0.0), wobble(0.3), wobble(0.6), wobble(0.9), pose):
+        s.update_geometry(w)
+        s.face_radiosity(E)
+    s.update_budget = 200
+    s.update_geometry(wobble(1.2))
+    s.vertex_radiosity(E * 2.0)
+lights = [Light("POINT", np.ones(3), position=np.array([200.0, 0.0, 0.0])), Light("SUN", np.ones(3)),
+          Light("SPOT", np.ones(3), position=np.array([0.0, 0.0, 200.0]), cos_half_angle=0.9, blend=0.2),
+          Light("AREA", np.ones(3), position=np.array([0.0, 200.0, 0.0]), direction=np.array([0.0, -1.0, 0.0]),
+                corners=np.array([[-5.0, 200.0, -5.0], [5.0, 200.0, -5.0], [5.0, 200.0, 5.0], [-5.0, 200.0, 5.0]]))]
+face_irradiance(v, f, lights, np.ones((9, 3)), 1.4)
+print(before, len(kernels), sorted(n for n, k in kernels.items() if len(k.signatures) > after[n]))
+"""
     root = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["False", "True"], out.stdout + out.stderr
+    before, n_kernels, *grown = out.stdout.split()
+    assert before == "0" and int(n_kernels) > 40, out.stdout + out.stderr
+    assert grown == ["[]"], out.stdout + out.stderr
 
 
 def test_a_kernel_that_fails_hands_over_to_the_numpy_code(monkeypatch):
