@@ -32,6 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import demo  # the demo's Suzanne and ear rig
+from benchdocs import host
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -243,6 +244,7 @@ def main(argv):
     real_solver = sync.SubsurfaceSolver
     kernels = f"compiled (numba {compiled.numba.__version__})" if compiled.ENABLED else "numpy only"
     print(f"bench_blender: bpy {bpy.app.version_string}, {args.updates} updates per figure (medians), {kernels}")
+    print(f"host: {host()}")
 
     # 1. Handler overhead, 30K vertices.
     sync.SubsurfaceSolver = StubSolver

@@ -9,7 +9,6 @@ plot docs/img/formfactor_error.png with this run's figures.
 """
 
 import argparse
-import platform
 import sys
 import time
 from pathlib import Path
@@ -19,7 +18,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchdocs import write_section  # noqa: E402
+from benchdocs import host, write_section  # noqa: E402
 
 from addon.solver import PRESETS, Material, form_factor, form_factor_reference  # noqa: E402
 from addon.solver.form_factor import (  # noqa: E402
@@ -96,10 +95,7 @@ def main():
 
     out(f"Mesh {args.mesh} ({len(faces)} triangles); receivers at face centroids and vertices; emitters within")
     out("three diameters. Errors against adaptive cubature converged to 1e-11 (values below 1e-250 left out).")
-    out(
-        f"Machine: {platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores; "
-        f"default tolerance {DEFAULT_TOLERANCE:g}."
-    )
+    out(f"Machine: {host()}; default tolerance {DEFAULT_TOLERANCE:g}.")
     out()
 
     # 1. All methods, marble at 10 cm (the paper's Table 4 setting).

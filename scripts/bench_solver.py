@@ -22,7 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchdocs import write_section  # noqa: E402
+from benchdocs import host, write_section  # noqa: E402
 
 from addon.solver import Material, SubsurfaceSolver, brute_force_radiosity, compiled, warm_up  # noqa: E402
 from addon.solver import links as lk  # noqa: E402
@@ -209,7 +209,7 @@ def main():
     out("irradiance, the best of three; on the fly: the median of three solves.")
     out("Memory: the link set, and the peak")
     out(f"traced by tracemalloc during an on-the-fly solve. Kernels: {kernels}, timed after a warm-up solve")
-    out("(`warm_up`: compilation is not timed).")
+    out(f"(`warm_up`: compilation is not timed). Host: {host()}.")
     out()
     out(
         "| mesh | triangles | links | links / tri | on-the-fly ms | incremental ms (recomputed) |"
