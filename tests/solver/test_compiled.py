@@ -633,12 +633,16 @@ def test_warm_up_compiles_every_kernel_a_solve_uses():
     kernel: no first solve waits for numba. (Counted by the kernels'
     signatures, which a load from numba's disk cache adds too. A whole-mesh
     deformation's second frame, ``links.retest``, once compiled during a
-    32K wobble's third frame: 1 s.)"""
+    32K wobble's third frame: 1 s.) The kernels that only many updates
+    reach (a history's turnover, the merge of parts) have machine code
+    after ``warm_up`` too."""
+    import json
     import subprocess
     import sys
     from pathlib import Path
 
     code = """
+import json
 import numpy as np
 from numba.core.registry import CPUDispatcher
 from addon.solver import Material, SubsurfaceSolver, compiled, warm_up
@@ -646,6 +650,7 @@ from addon.solver.io_mesh import sphere
 from addon.solver.irradiance import Light, face_irradiance
 
 kernels = {n: k for n, k in vars(compiled).items() if isinstance(k, CPUDispatcher)}
+rare = ["oldest_links", "renumber_epochs", "merge_count", "merge_write", "priority", "epoch_count"]
 before = sum(len(k.signatures) for k in kernels.values())
 warm_up()
 after = {n: len(k.signatures) for n, k in kernels.items()}
@@ -668,13 +673,14 @@ lights = [Light("POINT", np.ones(3), position=np.array([200.0, 0.0, 0.0])), Ligh
           Light("AREA", np.ones(3), position=np.array([0.0, 200.0, 0.0]), direction=np.array([0.0, -1.0, 0.0]),
                 corners=np.array([[-5.0, 200.0, -5.0], [5.0, 200.0, -5.0], [5.0, 200.0, 5.0], [-5.0, 200.0, 5.0]]))]
 face_irradiance(v, f, lights, np.ones((9, 3)), 1.4)
-print(before, len(kernels), sorted(n for n, k in kernels.items() if len(k.signatures) > after[n]))
+grown = sorted(n for n, k in kernels.items() if len(k.signatures) > after[n])
+print(json.dumps([before, len(kernels), grown, [n for n in rare if not after[n]]]))
 """
     root = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
-    before, n_kernels, *grown = out.stdout.split()
-    assert before == "0" and int(n_kernels) > 40, out.stdout + out.stderr
-    assert grown == ["[]"], out.stdout + out.stderr
+    before, n_kernels, grown, uncompiled = json.loads(out.stdout.splitlines()[-1])
+    assert before == 0 and n_kernels > 40, out.stdout + out.stderr
+    assert grown == [] and uncompiled == [], out.stdout + out.stderr
 
 
 def test_a_kernel_that_fails_hands_over_to_the_numpy_code(monkeypatch):
