@@ -349,43 +349,49 @@ def _exp64_parts(x):
 
 
 @_jit
-def _moment_terms(M, row, d0, d1, d2, a0, a1, a2):
-    """D.M.D, D.M.N and N.M.N for the symmetric ``M[row]`` (xx, yy, zz, xy,
-    xz, yz). The array and its row, not a view of the row (far links
-    without gradients 51-53 against 47-49 ns on one thread)."""
-    m0, m1, m2, m3, m4, m5 = M[row, 0], M[row, 1], M[row, 2], M[row, 3], M[row, 4], M[row, 5]
+def _moment_terms(m0, m1, m2, m3, m4, m5, d0, d1, d2, a0, a1, a2):
+    """D.M.D, D.M.N, N.M.N and the trace of the symmetric M = (xx, yy, zz,
+    xy, xz, yz)."""
     Md0, Md1, Md2 = m0 * d0 + m3 * d1 + m4 * d2, m3 * d0 + m1 * d1 + m5 * d2, m4 * d0 + m5 * d1 + m2 * d2
     Ma0, Ma1, Ma2 = m0 * a0 + m3 * a1 + m4 * a2, m3 * a0 + m1 * a1 + m5 * a2, m4 * a0 + m5 * a1 + m2 * a2
-    return d0 * Md0 + d1 * Md1 + d2 * Md2, d0 * Ma0 + d1 * Ma1 + d2 * Ma2, a0 * Ma0 + a1 * Ma1 + a2 * Ma2
+    return d0 * Md0 + d1 * Md1 + d2 * Md2, d0 * Ma0 + d1 * Ma1 + d2 * Ma2, a0 * Ma0 + a1 * Ma1 + a2 * Ma2, m0 + m1 + m2
 
 
 # fmt: off
 @_jit
-def far_coefficients(centroid, normal, area, second_moment, triangles, order, r, e, cubature, gradients,
-                     offset, z, sigma, scale, clearance, dead, out):
+def far_coefficients(t64, t32, triangles, order, r, e, cubature, gradients, offset, z, sigma, scale, clearance,
+                     dead, out):
 # fmt: on
     """``links.far_coefficients`` (``links._sampled``) into ``out`` (7, 3, k),
     or (1, 3, k) without ``gradients``: per link, the emitter's centroid with
     its second moment, or its triangle's 7-point rule (``cubature``), at the
     receiver's six poles, with the receiver's second moment when
     ``gradients``; zero for links ``dead`` (k,) bool, unless it is empty.
+    ``t64``, ``t32``: the nodes' geometry (``NodeGeometry.far_table``).
 
-    Blocks of emitter samples (a link's centroid, or its seven points): the
-    products each sample shares between the poles are read into contiguous
-    arrays first, then each pole is plain arithmetic over the block
-    (``_exp_parts`` for its exponential), which vectorises: 51-73 against
-    135-190 ns a link on one thread (docs/design.md, "Compiled kernels").
-    The poles' arithmetic is single precision, as the coefficients' store:
-    twice the lanes of double, and far links to leaf receivers 166 against
-    90 ns on a machine 3x slower than the one of the figures above (within
-    2.5e-6 of the numpy code). Each channel's gradients come from three
-    sums over its two poles, as in ``links._sampled``."""
+    Blocks of emitter samples (a link's centroid, or its seven points): each
+    link's two rows of the table are read into contiguous arrays (the
+    offset between the centroids in double precision), then the products a
+    sample shares between the poles, and each pole, are plain arithmetic
+    over the block (``_exp_parts`` for its exponential), which vectorises:
+    51-73 against 135-190 ns a link on one thread when the poles alone were
+    (docs/design.md, "Compiled kernels"); the table and the products over
+    the block made the 32K sphere's far links to cluster receivers 1.21-1.27
+    and to leaves 1.10-1.13 times faster again, on one thread. The
+    arithmetic is single precision, as the coefficients' store: twice the
+    lanes of double, and far links to leaf receivers 166 against 90 ns on a
+    machine 3x slower than the one of the first figures (within 2.5e-6 of
+    the numpy code). The 7-point rule's samples keep their products link by
+    link (as fast). Each channel's gradients come from three sums over its
+    two poles, as in ``links._sampled``."""
     nq = 7 if cubature else 1
     per_block = _SAMPLES // nq
-    geo = np.zeros((19, _SAMPLES), np.float32)
-    D0, D1, D2, dd, dN, dn, Nn, wq, N0, N1, N2 = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], \
-        geo[8], geo[9], geo[10]
-    DMD, DMN, NMN, trM, DrD, DrN, NrN, trMr = geo[11], geo[12], geo[13], geo[14], geo[15], geo[16], geo[17], geo[18]
+    geo = np.zeros((34, _SAMPLES), np.float32)
+    D0, D1, D2, N0, N1, N2, n0, n1, n2, wq = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], \
+        geo[8], geo[9]
+    Me, Mr = geo[10:16], geo[16:22]
+    dd, dN, dn, Nn, DMD, DMN, NMN, trM, DrD, DrN, NrN, trMr = geo[22], geo[23], geo[24], geo[25], geo[26], \
+        geo[27], geo[28], geo[29], geo[30], geo[31], geo[32], geo[33]
     s_p, mantissa, bits = np.empty(_SAMPLES, np.float32), np.empty(_SAMPLES, np.float32), np.empty(_SAMPLES, np.int32)
     two = bits.view(np.float32)
     val, u = np.empty((6, _SAMPLES), np.float32), np.empty((6, _SAMPLES), np.float32)
@@ -398,36 +404,54 @@ def far_coefficients(centroid, normal, area, second_moment, triangles, order, r,
         if dead.shape[0]:
             for i in range(n_links):
                 live[i] = not dead[lo + i]
-        for i in range(n_links):
-            a, b = r[lo + i], e[lo + i]
-            a0, a1, a2 = normal[a, 0], normal[a, 1], normal[a, 2]
-            n0, n1, n2 = normal[b, 0], normal[b, 1], normal[b, 2]
-            Nn_i = a0 * n0 + a1 * n1 + a2 * n2
-            for q in range(nq):
-                j = i * nq + q
-                if cubature:
-                    t = order[b]
+        if cubature:
+            for i in range(n_links):
+                a, b = r[lo + i], e[lo + i]
+                t = order[b]
+                a0, a1, a2 = t32[a, 6], t32[a, 7], t32[a, 8]
+                Nn_i = a0 * t32[b, 6] + a1 * t32[b, 7] + a2 * t32[b, 8]
+                for q in range(nq):
+                    j = i * nq + q
                     bu, bv = TRIANGLE_BARY[q, 0], TRIANGLE_BARY[q, 1]
                     bw = 1.0 - bu - bv
                     y0 = bu * triangles[t, 0, 0] + bv * triangles[t, 1, 0] + bw * triangles[t, 2, 0]
                     y1 = bu * triangles[t, 0, 1] + bv * triangles[t, 1, 1] + bw * triangles[t, 2, 1]
                     y2 = bu * triangles[t, 0, 2] + bv * triangles[t, 1, 2] + bw * triangles[t, 2, 2]
-                    wq[j] = area[b] * TRIANGLE_W[q]
-                else:
-                    y0, y1, y2 = centroid[b, 0], centroid[b, 1], centroid[b, 2]
-                    wq[j] = area[b]
-                d0, d1, d2 = y0 - centroid[a, 0], y1 - centroid[a, 1], y2 - centroid[a, 2]
-                Nn[j] = Nn_i
+                    d0, d1, d2 = _F(y0 - t64[a, 0]), _F(y1 - t64[a, 1]), _F(y2 - t64[a, 2])
+                    wq[j] = t32[b, 9] * _F(TRIANGLE_W[q])
+                    Nn[j] = Nn_i
+                    dd[j] = d0 * d0 + d1 * d1 + d2 * d2
+                    dN[j] = d0 * a0 + d1 * a1 + d2 * a2
+                    dn[j] = d0 * t32[b, 6] + d1 * t32[b, 7] + d2 * t32[b, 8]
+                    if gradients:
+                        D0[j], D1[j], D2[j], N0[j], N1[j], N2[j] = d0, d1, d2, a0, a1, a2
+                        sm = t32[a, 10], t32[a, 11], t32[a, 12], t32[a, 13], t32[a, 14], t32[a, 15]
+                        DrD[j], DrN[j], NrN[j], trMr[j] = _moment_terms(*sm, d0, d1, d2, a0, a1, a2)
+        else:
+            # Each link's rows into the block, then its arithmetic over it.
+            for j in range(n_links):
+                a, b = r[lo + j], e[lo + j]
+                D0[j], D1[j], D2[j] = t64[b, 0] - t64[a, 0], t64[b, 1] - t64[a, 1], t64[b, 2] - t64[a, 2]
+                N0[j], N1[j], N2[j] = t32[a, 6], t32[a, 7], t32[a, 8]
+                n0[j], n1[j], n2[j] = t32[b, 6], t32[b, 7], t32[b, 8]
+                wq[j] = t32[b, 9]
+                for w in range(6):
+                    Me[w, j] = t32[b, 10 + w]
+                if gradients:
+                    for w in range(6):
+                        Mr[w, j] = t32[a, 10 + w]
+            for j in range(m):
+                d0, d1, d2, a0, a1, a2 = D0[j], D1[j], D2[j], N0[j], N1[j], N2[j]
+                Nn[j] = a0 * n0[j] + a1 * n1[j] + a2 * n2[j]
                 dd[j] = d0 * d0 + d1 * d1 + d2 * d2
                 dN[j] = d0 * a0 + d1 * a1 + d2 * a2
-                dn[j] = d0 * n0 + d1 * n1 + d2 * n2
-                if not cubature:
-                    DMD[j], DMN[j], NMN[j] = _moment_terms(second_moment, b, d0, d1, d2, a0, a1, a2)
-                    trM[j] = second_moment[b, 0] + second_moment[b, 1] + second_moment[b, 2]
-                if gradients:
-                    D0[j], D1[j], D2[j], N0[j], N1[j], N2[j] = d0, d1, d2, a0, a1, a2
-                    DrD[j], DrN[j], NrN[j] = _moment_terms(second_moment, a, d0, d1, d2, a0, a1, a2)
-                    trMr[j] = second_moment[a, 0] + second_moment[a, 1] + second_moment[a, 2]
+                dn[j] = d0 * n0[j] + d1 * n1[j] + d2 * n2[j]
+                sm = Me[0, j], Me[1, j], Me[2, j], Me[3, j], Me[4, j], Me[5, j]
+                DMD[j], DMN[j], NMN[j], trM[j] = _moment_terms(*sm, d0, d1, d2, a0, a1, a2)
+            if gradients:
+                for j in range(m):
+                    sm = Mr[0, j], Mr[1, j], Mr[2, j], Mr[3, j], Mr[4, j], Mr[5, j]
+                    DrD[j], DrN[j], NrN[j], trMr[j] = _moment_terms(*sm, D0[j], D1[j], D2[j], N0[j], N1[j], N2[j])
         for p in range(6):
             c, zp, sg, cl2 = _F(offset[p]), _F(z[p]), _F(sigma[p]), clear2[p]
             for j in range(m):
@@ -1858,8 +1882,8 @@ def arrange(far, cubature, near, n_leaves, n, by_receiver):
     bounds = np.empty(6, np.int64)
     for run in range(6):
         bounds[run] = start[run * per]
-    recv = np.empty(k, np.int64)
-    emit = np.empty(k, np.int64)
+    recv = np.empty(k, np.int32)
+    emit = np.empty(k, np.int32)
     for i in range(k):
         key = _run_key(i, far, cubature, near, n_leaves, n, by_receiver)
         at = start[key]

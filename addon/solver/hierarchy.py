@@ -176,7 +176,7 @@ class NodeGeometry:
     radius: np.ndarray
     second_moment: np.ndarray
     normal_spread: np.ndarray
-    _components: dict = field(default_factory=dict, repr=False, compare=False)
+    _components: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def components(self, dtype=np.float64):
         """Centroid, normal and radius as (7, n) rows of ``dtype``, one
@@ -187,6 +187,23 @@ class NodeGeometry:
             rows = np.concatenate([self.centroid.T, self.normal.T, self.radius[None]])
             self._components[key] = rows.astype(dtype, copy=False)
         return self._components[key]
+
+    def far_table(self):
+        """What a far link reads of each node, one 64-byte row on a 64-byte
+        boundary (one cache line; five arrays took five): as (n, 8) float64,
+        the centroid in columns 0-2; as (n, 16) float32 (the same memory),
+        the normal in 6-8, the area in 9 and the second moment in 10-15
+        (made once per geometry)."""
+        if "far" not in self._components:
+            n = self.area.shape[0]
+            buf = np.zeros(n * 8 + 8)
+            skip = (-buf.ctypes.data % 64) // 8
+            t64 = buf[skip : skip + n * 8].reshape(n, 8)
+            t32 = t64.view(np.float32)
+            t64[:, :3] = self.centroid
+            t32[:, 6:9], t32[:, 9], t32[:, 10:] = self.normal, self.area, self.second_moment
+            self._components["far"] = t64, t32
+        return self._components["far"]
 
 
 def node_geometry(tree, triangles):

@@ -123,9 +123,12 @@ class Links:
 
     Attributes
     ----------
-    recv, emit : (k,) int64
+    recv, emit : (k,) int32 (``NODE_DTYPE``)
         Node indices; run i is ``[bounds[i], bounds[i + 1])``, sorted by
-        receiver within it when the links are kept (``arrange``).
+        receiver within it when the links are kept (``arrange``). Half the
+        bytes of int64, which every pass over the links reads (the gather of
+        a 32K sphere's far links to cluster receivers 12.4 against 16.0 ms
+        on one thread).
     bounds : (6,) int64
     cluster_coef : (7, 3, bounds[2]) float32
         Per coefficient, channel and link, per unit irradiance of the emitter
@@ -160,6 +163,8 @@ class Links:
     separation: np.ndarray = None
 
     def __post_init__(self):
+        self.recv = np.ascontiguousarray(self.recv, dtype=NODE_DTYPE)
+        self.emit = np.ascontiguousarray(self.emit, dtype=NODE_DTYPE)
         if self.dead is None:
             self.dead = np.zeros(self.recv.shape[0], dtype=bool)
         if self.epoch is None:
@@ -237,7 +242,7 @@ def concatenate(parts):
         np.cumsum(start, out=start)
         bounds = start[::n].copy()
         k, kc = int(bounds[-1]), int(bounds[2])
-        out = np.empty((3, k), dtype=np.int64)
+        out = np.empty((3, k), dtype=NODE_DTYPE)
         cluster = np.empty((7, 3, kc), dtype=COEF_DTYPE)
         leaf = np.empty((3, k - kc), dtype=COEF_DTYPE)
         for p in parts:
@@ -671,12 +676,12 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
     if compiled.ENABLED:
         offset, z, sigma = pole_offsets(material)
         dead = np.zeros(0, bool) if dead is None else dead
+        table = geom.far_table()
 
         def part(lo, hi):
             compiled.far_coefficients(
-                geom.centroid, geom.normal, geom.area, geom.second_moment, triangles, tree.order, r[lo:hi],
-                e[lo:hi], bool(cubature), bool(gradients), offset, z, sigma, material.alpha_prime / (4.0 * np.pi),
-                POLE_CLEARANCE, dead[lo:hi], out[:, :, lo:hi],
+                *table, triangles, tree.order, r[lo:hi], e[lo:hi], bool(cubature), bool(gradients), offset, z,
+                sigma, material.alpha_prime / (4.0 * np.pi), POLE_CLEARANCE, dead[lo:hi], out[:, :, lo:hi],
             )  # fmt: skip
 
         compiled.parallel_map(part, k)

@@ -101,10 +101,12 @@ def test_modes_agree_and_incremental_equals_from_scratch():
 def test_on_the_fly_never_holds_the_whole_link_set():
     """On the fly, each refinement round's links are computed, gathered and
     dropped (``SubsurfaceSolver._stream``): a solve's peak memory stays below
-    what render mode keeps for the same links (measured 0.7 of it, against
-    1.4 when the on-the-fly solve made the whole set first), with the same
-    answer."""
-    v, f = ball(4)
+    what render mode keeps for the same links (measured 0.68 of it; 0.74 on
+    the sphere of 2,048 faces before the links' node indices were 32-bit,
+    against 1.4 when the on-the-fly solve made the whole set first), with
+    the same answer. On 8,192 faces, where the links outweigh the arrays
+    per node (with 32-bit links, on 2,048 faces: 0.91)."""
+    v, f = ball(5)
     m = Material.preset("marble")
     E = sun(v, f)
     render = SubsurfaceSolver(v, f, m, mode="render")
