@@ -132,7 +132,8 @@ def timed_modes(v, f, E, material=MARBLE, tolerance=None, modes=("on-the-fly", "
         # Memory in a second solve: tracing slows numpy's allocations.
         tracemalloc.start()
         s.face_radiosity(E)
-        out["peak_MB"] = tracemalloc.get_traced_memory()[1] / 1e6
+        # With the buffers it keeps from the solve before (``Arena``).
+        out["peak_MB"] = (tracemalloc.get_traced_memory()[1] + s.stats["scratch_bytes"]) / 1e6
         tracemalloc.stop()
     if "incremental" in modes:
         # The wobble's frames from the second on are timed, as the pose's
@@ -207,8 +208,8 @@ def main():
     out(f"(every vertex moves up to 0.5 mm), the median; incremental, pose: frames 2-{FRAMES + 1} of a bend of the")
     out("mesh's last 15% along its longest axis (0.6 mm more at the tip each), the median; render: a new")
     out("irradiance, the best of three; on the fly: the median of three solves.")
-    out("Memory: the link set, and the peak")
-    out(f"traced by tracemalloc during an on-the-fly solve. Kernels: {kernels}, timed after a warm-up solve")
+    out("Memory: the link set, and the peak traced by tracemalloc during an on-the-fly solve plus the buffers")
+    out(f"that mode keeps between solves. Kernels: {kernels}, timed after a warm-up solve")
     out(f"(`warm_up`: compilation is not timed). Host: {host()}.")
     out()
     out(

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import compiled, rigid
+from .arena import local
 from .cubature import TRIANGLE_BARY, TRIANGLE_W
 from .dipole import POLE_CLEARANCE, pole_offsets, pole_term
 from .form_factor import (
@@ -223,10 +224,16 @@ def arrange(n_leaves, far, cubature, near, by_receiver):
     return _without_coefficients(recv[order], emit[order], bounds, by_receiver)
 
 
-def _without_coefficients(recv, emit, bounds, by_receiver):
-    """``Links`` of arranged receivers, emitters and bounds, coefficients zero."""
+def _without_coefficients(recv, emit, bounds, by_receiver, arena=None):
+    """``Links`` of arranged receivers, emitters and bounds, coefficients
+    zero; or undefined, in buffers of ``arena`` (``arena.Arena``), for
+    links used once and all computed."""
     k, kc = recv.shape[0], int(bounds[2])
-    coef = (np.zeros((7, 3, kc), dtype=COEF_DTYPE), np.zeros((3, k - kc), dtype=COEF_DTYPE))
+    shapes = ((7, 3, kc), (3, k - kc))
+    if arena is None:
+        coef = tuple(np.zeros(shape, dtype=COEF_DTYPE) for shape in shapes)
+    else:
+        coef = tuple(arena.local(shape, COEF_DTYPE) for shape in shapes)
     return Links(recv, emit, bounds, *coef, by_receiver=by_receiver)
 
 
@@ -278,7 +285,7 @@ def concatenate(parts):
     )
 
 
-def refine(tree, geom, material, oracle, start=None, consume=None):
+def refine(tree, geom, material, oracle, start=None, consume=None, arena=None):
     """Link set by level-synchronous refinement from (root, root), or from
     the candidate links ``start`` (receivers (k,), emitters (k,)).
 
@@ -288,7 +295,10 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
     overlap (self links) always open; leaf pairs that fail become near links.
     With ``consume``, each round's links go to ``consume(links)`` instead, a
     ``Links`` in runs as ``arrange`` leaves them unsorted, and none are
-    returned (the on-the-fly mode keeps no more than a round's).
+    returned (the on-the-fly mode keeps no more than a round's); their
+    arrays, and the rounds', are in buffers of ``arena`` if given
+    (``arena.Arena``; with the compiled kernels), and ``consume`` computes
+    every coefficient and keeps none of them.
 
     Returns
     -------
@@ -306,7 +316,7 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
     single = oracle_geometry(geom, oracle)
     r_cand, e_cand = (np.array([tree.root]), np.array([tree.root])) if start is None else start
     far, cub, near = [np.zeros((0, 2), dtype=np.int64)], [np.zeros(0, dtype=bool)], [np.zeros((0, 2), dtype=np.int64)]
-    tested = 0
+    tested, parity = 0, 0
     if compiled.ENABLED:
         # Rounds append to arrays grown in place: joining per-round arrays
         # took a quarter of the refinement at 32K (50 MB copied to fresh pages).
@@ -320,15 +330,21 @@ def refine(tree, geom, material, oracle, start=None, consume=None):
         if compiled.ENABLED:
             size = compiled.piece_size(r_cand.size)
             counts = np.zeros((-(-r_cand.size // size), 6), np.int64)
-            action = np.empty(r_cand.size, np.int8)
+            action = local(arena, r_cand.size, np.int8)
             rounds = (tree, geom.radius, action, counts, size)
-            link_badness(single, is_leaf, r_cand, e_cand, material, oracle, rounds)
+            mark = 0 if arena is None else arena.mark()
+            link_badness(single, is_leaf, r_cand, e_cand, material, oracle, rounds, arena=arena)
+            if arena is not None:
+                arena.release(mark)  # the badness, once the round's actions are decided
             args = (r_cand, e_cand, action, tree.child_ptr, tree.children, counts, size)
             if consume is None:
                 r_cand, e_cand = compiled.refine_round(*args, links)
             else:
-                arranged, (r_cand, e_cand) = compiled.refine_round_runs(*args)
-                consume(_without_coefficients(*arranged, by_receiver=False))
+                parity = 1 - parity
+                arranged, (r_cand, e_cand) = compiled.refine_round_runs(*args, arena, parity)
+                consume(_without_coefficients(*arranged, by_receiver=False, arena=arena))
+                if arena is not None:
+                    arena.release()
             continue
         bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
@@ -438,7 +454,7 @@ def _no_links():
     return np.empty((0, 2), np.int64), np.empty(0, bool), np.empty((0, 2), np.int64)
 
 
-def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None, bounds=False):
+def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None, bounds=False, arena=None):
     """``_link_badness`` in blocks small enough for the temporaries to stay
     in cache, in single precision: the oracle compares estimates with
     budgets, which need no more (and it runs twice as fast). With the
@@ -454,9 +470,10 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None, bound
     largest over channels of the centroid rule's emitter badness and of the
     receiver badness (inf where the nodes overlap, and for the solid-angle
     oracle, whose links are always re-tested), and the smallest separation
-    from the receiver's poles."""
+    from the receiver's poles. The results are in buffers of ``arena`` if
+    given (``arena.Arena``)."""
     k = r.shape[0]
-    bad_e, bad_r, cubature = np.empty(k, dtype=np.float32), np.empty(k, dtype=np.float32), np.empty(k, dtype=bool)
+    bad_e, bad_r, cubature = local(arena, k, np.float32), local(arena, k, np.float32), local(arena, k, bool)
     bound, separation = (np.empty(k, np.float32), np.empty(k, np.float32)) if bounds else (None, None)
     geom = oracle_geometry(geom, oracle)
     if round_counts is None:

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import compiled
 from . import links as lk
+from .arena import Arena
 from .evaluate import emitter_table, gather, pull_up, push_down
 from .hierarchy import node_geometry
 from .hierarchy_clusters import build_cluster_tree
@@ -88,7 +89,10 @@ class SubsurfaceSolver:
     ----------
     stats : dict
         Figures from the last solve: faces, leaves, nodes, links (far, near),
-        candidates tested, recomputed coefficients, seconds per phase.
+        candidates tested, recomputed coefficients, seconds per phase, and
+        the bytes of the buffers the on-the-fly mode keeps between solves
+        (``scratch_bytes``, ``arena.Arena``: the largest refinement round's
+        arrays; they spare each solve the page faults of fresh memory).
     face_groups : bool
         Whether the cluster tree was built within ``face_groups``.
     update_budget : int or None
@@ -180,6 +184,7 @@ class SubsurfaceSolver:
         self._body_wait = 0  # moves left before rigid bodies are looked for again
         self._link_stats = {}
         self._geometry_seconds = 0.0
+        self._arena = Arena()  # the on-the-fly mode's rounds' buffers, kept between solves
         self._geometry()
 
     # -- geometry and material -------------------------------------------------
@@ -656,6 +661,7 @@ class SubsurfaceSolver:
             seconds=t2 - t0,
             links_per_face=self._link_stats["links"] / len(self.faces),
             deferred=self._deferred,
+            scratch_bytes=self._arena.nbytes,
         )
         self._link_stats = dict(
             self._link_stats,
@@ -675,7 +681,7 @@ class SubsurfaceSolver:
         result for ``_link``'s links, in a fraction of the memory). Returns B
         and the seconds spent gathering."""
         self._history, self._deferred, self._scores = None, 0, None
-        sums = self._sums(E_node, E_leaf, spare=True)
+        sums = self._sums(E_node, E_leaf, spare=True, arena=self._arena)
         counts = {"links": 0, "near": 0}
         seconds = np.zeros(3)  # far, near, gather
 
@@ -688,7 +694,7 @@ class SubsurfaceSolver:
             counts["near"] += int(links.bounds[5] - links.bounds[4])
 
         t = time.perf_counter()
-        *_, tested = lk.refine(self.tree, self.geom, self.material, self.oracle, consume=consume)
+        *_, tested = lk.refine(self.tree, self.geom, self.material, self.oracle, consume=consume, arena=self._arena)
         t_refine = time.perf_counter() - t - float(seconds.sum())
         k, near = counts["links"], counts["near"]
         self._link_stats = dict(
@@ -697,7 +703,7 @@ class SubsurfaceSolver:
         )  # fmt: skip
         return self._finish(sums, per_leaf), float(seconds[2])
 
-    def _sums(self, E_node, E_leaf, spare=False):
+    def _sums(self, E_node, E_leaf, spare=False, arena=None):
         """What the gathers add into, from ``E_node`` (n, 3), the irradiance
         pulled up to every node (``pull_up``) from ``E_leaf`` (L, 3): the
         sums at cluster receivers (n, 7, 3; all 7 coefficients) and at
@@ -707,14 +713,19 @@ class SubsurfaceSolver:
         precision (a mixed product is twice as slow), scaled to at most 1 so
         that none overflows or underflows it, that scale, and what
         ``gather`` needs for the irradiance that receivers see of cluster
-        emitters (their moments)."""
+        emitters (their moments). The sums are in buffers of ``arena`` if
+        given."""
         peak = float(E_node.max(initial=0.0)) or 1.0
         E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
         moments = emitter_table(self.tree, self.geom, E_leaf, E_node, peak)
         emitters = moments, np.array([self.material.sigma_tr, self.material.z_r**2], dtype=lk.COEF_DTYPE)
         threads = compiled.THREADS if spare and compiled.ENABLED else 1
-        acc = [np.zeros((self.tree.n_nodes, 7, 3)) for _ in range(threads)]
-        leaf = [np.zeros((self.tree.n_leaves, 1, 3)) for _ in range(threads)]
+        if arena is None:
+            acc = [np.zeros((self.tree.n_nodes, 7, 3)) for _ in range(threads)]
+            leaf = [np.zeros((self.tree.n_leaves, 1, 3)) for _ in range(threads)]
+        else:
+            acc = [arena.zeros(f"acc{i}", (self.tree.n_nodes, 7, 3), np.float64) for i in range(threads)]
+            leaf = [arena.zeros(f"leaf{i}", (self.tree.n_leaves, 1, 3), np.float64) for i in range(threads)]
         return acc, leaf, E_channels, peak, emitters
 
     def _gather(self, links, sums):

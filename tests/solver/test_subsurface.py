@@ -100,12 +100,14 @@ def test_modes_agree_and_incremental_equals_from_scratch():
 )
 def test_on_the_fly_never_holds_the_whole_link_set():
     """On the fly, each refinement round's links are computed, gathered and
-    dropped (``SubsurfaceSolver._stream``): a solve's peak memory stays below
-    what render mode keeps for the same links (measured 0.68 of it; 0.74 on
-    the sphere of 2,048 faces before the links' node indices were 32-bit,
-    against 1.4 when the on-the-fly solve made the whole set first), with
-    the same answer. On 8,192 faces, where the links outweigh the arrays
-    per node (with 32-bit links, on 2,048 faces: 0.91)."""
+    dropped (``SubsurfaceSolver._stream``): a solve's peak memory, with the
+    buffers the mode keeps between solves (``stats["scratch_bytes"]``),
+    stays below what render mode keeps for the same links (measured 0.81
+    of it; 0.68 without kept buffers, and 0.74 on the sphere of 2,048
+    faces before the links' node indices were 32-bit; 1.4 when the
+    on-the-fly solve made the whole set first), with the same answer. On
+    8,192 faces, where the links outweigh the arrays per node (on 2,048
+    faces: 1.01)."""
     v, f = ball(5)
     m = Material.preset("marble")
     E = sun(v, f)
@@ -117,9 +119,10 @@ def test_on_the_fly_never_holds_the_whole_link_set():
     tracemalloc.start()
     try:
         B = s.face_radiosity(E)
-        peak = tracemalloc.get_traced_memory()[1]
+        peak = tracemalloc.get_traced_memory()[1] + s.stats["scratch_bytes"]
     finally:
         tracemalloc.stop()
+    assert s.stats["scratch_bytes"] > 0
     assert peak < 0.85 * kept, (peak, kept)
     assert s.stats["links"] == render.stats["links"] and s.stats["near_links"] == render.stats["near_links"]
     np.testing.assert_allclose(B, expected, rtol=1e-5)
