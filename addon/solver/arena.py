@@ -3,10 +3,10 @@ makes afresh in every refinement round.
 
 Those arrays grow round by round, so the allocator seldom has a freed block
 large enough and maps fresh pages for them, which the kernel zeroes on first
-touch, one page fault per 4 KB: a 32K sphere's solve took 9-15K faults and
-40-180 ms of system time on two threads (with glibc told to keep freed
-memory, 0-660 faults and 0-4 ms, and the solve 374-389 against 447-454 ms).
-Kept memory faults once, in the first solve.
+touch, one page fault per 4 KB: a 32K sphere's solve took 8.6-14K faults and
+45-184 ms of system time on two threads (with glibc told to keep freed
+memory, 1-663 faults and 0-4 ms, and the solve 374-389 against 447-454 ms;
+docs/design.md, Modes). Kept memory faults once, in the first solve.
 """
 
 import numpy as np
