@@ -674,11 +674,14 @@ lights = [Light("POINT", np.ones(3), position=np.array([200.0, 0.0, 0.0])), Ligh
                 corners=np.array([[-5.0, 200.0, -5.0], [5.0, 200.0, -5.0], [5.0, 200.0, 5.0], [-5.0, 200.0, 5.0]]))]
 face_irradiance(v, f, lights, np.ones((9, 3)), 1.4)
 grown = sorted(n for n, k in kernels.items() if len(k.signatures) > after[n])
-print(json.dumps([before, len(kernels), grown, [n for n in rare if not after[n]]]))
+print(json.dumps([before, len(kernels), grown, [n for n in rare if not after[n]], compiled.FAILURE]))
 """
     root = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
-    before, n_kernels, grown, uncompiled = json.loads(out.stdout.splitlines()[-1])
+    before, n_kernels, grown, uncompiled, failure = json.loads(out.stdout.splitlines()[-1])
+    # A kernel that raised in ``warm_up`` turns them all off, and the rest
+    # of the sequence would then compile nothing.
+    assert failure == "", failure
     assert before == 0 and n_kernels > 40, out.stdout + out.stderr
     assert grown == [] and uncompiled == [], out.stdout + out.stderr
 
