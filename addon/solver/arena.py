@@ -82,6 +82,26 @@ def _view(buf, start, shape, dtype):
     return buf[at : at + _size(shape, dtype)].view(dtype).reshape(shape)
 
 
-def local(arena, shape, dtype):
-    """``arena.local``, or ``np.empty`` without an arena."""
-    return np.empty(shape, dtype) if arena is None else arena.local(shape, dtype)
+class Fresh:
+    """``Arena``'s interface over fresh memory every time (``np.empty``,
+    ``np.zeros``): what callers without kept buffers pass."""
+
+    nbytes = 0
+
+    def take(self, name, shape, dtype):
+        return np.empty(shape, dtype)
+
+    def zeros(self, name, shape, dtype):
+        return np.zeros(shape, dtype)
+
+    def local(self, shape, dtype):
+        return np.empty(shape, dtype)
+
+    def mark(self):
+        return 0
+
+    def release(self, mark=0):
+        pass
+
+
+FRESH = Fresh()

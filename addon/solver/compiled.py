@@ -25,7 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from .arena import local
+from .arena import FRESH
 from .cubature import GL_ORDERS, TRIANGLE_BARY, TRIANGLE_W
 
 try:
@@ -1833,23 +1833,21 @@ def refine_round(r, e, action, child_ptr, children, counts, size, links):
     return next_r, next_e
 
 
-def refine_round_runs(r, e, action, child_ptr, children, counts, size, arena=None, parity=0):
+def refine_round_runs(r, e, action, child_ptr, children, counts, size, arena=FRESH, parity=0):
     """``round_write_runs`` over all candidates of a round, shared between
     threads (``refine_round``'s ``counts``): the round's links as receivers,
     emitters (k,) in runs and the runs' bounds (6,) (``links.arrange``'s
     order without sorting by receiver), and the next round's (receivers,
-    emitters), in buffers of ``arena`` if given (the next round's in those
-    of ``parity``, 0 or 1: this round's candidates are in the other's)."""
+    emitters), in buffers of ``arena`` (``arena.Arena``; the next round's
+    in those of ``parity``, 0 or 1: this round's candidates are in the
+    other's)."""
     k = r.shape[0]
     total = counts.sum(axis=0)
     bounds = np.concatenate([[0], np.cumsum(total[:5])])
     at = np.cumsum(counts, axis=0) - counts
     at[:, :5] += bounds[:5]
-    recv, emit = local(arena, bounds[5], r.dtype), local(arena, bounds[5], r.dtype)
-    if arena is None:
-        next_r, next_e = np.empty(total[5], r.dtype), np.empty(total[5], r.dtype)
-    else:
-        next_r, next_e = (arena.take(f"{name}{parity}", total[5], r.dtype) for name in ("next_r", "next_e"))
+    recv, emit = arena.local(bounds[5], r.dtype), arena.local(bounds[5], r.dtype)
+    next_r, next_e = (arena.take(f"{name}{parity}", total[5], r.dtype) for name in ("next_r", "next_e"))
 
     def part(lo, hi):
         round_write_runs(r, e, action, child_ptr, children, lo, hi, at[lo // size], recv, emit, next_r, next_e)

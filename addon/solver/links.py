@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import compiled, rigid
-from .arena import local
+from .arena import FRESH
 from .cubature import TRIANGLE_BARY, TRIANGLE_W
 from .dipole import POLE_CLEARANCE, pole_offsets, pole_term
 from .form_factor import (
@@ -285,7 +285,7 @@ def concatenate(parts):
     )
 
 
-def refine(tree, geom, material, oracle, start=None, consume=None, arena=None):
+def refine(tree, geom, material, oracle, start=None, consume=None, arena=FRESH):
     """Link set by level-synchronous refinement from (root, root), or from
     the candidate links ``start`` (receivers (k,), emitters (k,)).
 
@@ -296,9 +296,9 @@ def refine(tree, geom, material, oracle, start=None, consume=None, arena=None):
     With ``consume``, each round's links go to ``consume(links)`` instead, a
     ``Links`` in runs as ``arrange`` leaves them unsorted, and none are
     returned (the on-the-fly mode keeps no more than a round's); their
-    arrays, and the rounds', are in buffers of ``arena`` if given
-    (``arena.Arena``; with the compiled kernels), and ``consume`` computes
-    every coefficient and keeps none of them.
+    arrays, and the rounds', are in buffers of ``arena`` (``arena.Arena``,
+    with the compiled kernels; ``consume`` then computes every coefficient
+    and keeps none of them).
 
     Returns
     -------
@@ -330,12 +330,11 @@ def refine(tree, geom, material, oracle, start=None, consume=None, arena=None):
         if compiled.ENABLED:
             size = compiled.piece_size(r_cand.size)
             counts = np.zeros((-(-r_cand.size // size), 6), np.int64)
-            action = local(arena, r_cand.size, np.int8)
+            action = arena.local(r_cand.size, np.int8)
             rounds = (tree, geom.radius, action, counts, size)
-            mark = 0 if arena is None else arena.mark()
+            mark = arena.mark()
             link_badness(single, is_leaf, r_cand, e_cand, material, oracle, rounds, arena=arena)
-            if arena is not None:
-                arena.release(mark)  # the badness, once the round's actions are decided
+            arena.release(mark)  # the badness, once the round's actions are decided
             args = (r_cand, e_cand, action, tree.child_ptr, tree.children, counts, size)
             if consume is None:
                 r_cand, e_cand = compiled.refine_round(*args, links)
@@ -343,8 +342,7 @@ def refine(tree, geom, material, oracle, start=None, consume=None, arena=None):
                 parity = 1 - parity
                 arranged, (r_cand, e_cand) = compiled.refine_round_runs(*args, arena, parity)
                 consume(_without_coefficients(*arranged, by_receiver=False, arena=arena))
-                if arena is not None:
-                    arena.release()
+                arena.release()
             continue
         bad_e, bad_r, cubature = link_badness(single, is_leaf, r_cand, e_cand, material, oracle)
         ok = (bad_e <= 1.0) & (bad_r <= 1.0)
@@ -454,7 +452,7 @@ def _no_links():
     return np.empty((0, 2), np.int64), np.empty(0, bool), np.empty((0, 2), np.int64)
 
 
-def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None, bounds=False, arena=None):
+def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None, bounds=False, arena=FRESH):
     """``_link_badness`` in blocks small enough for the temporaries to stay
     in cache, in single precision: the oracle compares estimates with
     budgets, which need no more (and it runs twice as fast). With the
@@ -470,10 +468,10 @@ def link_badness(geom, is_leaf, r, e, material, oracle, round_counts=None, bound
     largest over channels of the centroid rule's emitter badness and of the
     receiver badness (inf where the nodes overlap, and for the solid-angle
     oracle, whose links are always re-tested), and the smallest separation
-    from the receiver's poles. The results are in buffers of ``arena`` if
-    given (``arena.Arena``)."""
+    from the receiver's poles. The results are in buffers of ``arena``
+    (``arena.Arena``)."""
     k = r.shape[0]
-    bad_e, bad_r, cubature = local(arena, k, np.float32), local(arena, k, np.float32), local(arena, k, bool)
+    bad_e, bad_r, cubature = arena.local(k, np.float32), arena.local(k, np.float32), arena.local(k, bool)
     bound, separation = (np.empty(k, np.float32), np.empty(k, np.float32)) if bounds else (None, None)
     geom = oracle_geometry(geom, oracle)
     if round_counts is None:

@@ -16,7 +16,7 @@ import numpy as np
 
 from . import compiled
 from . import links as lk
-from .arena import Arena
+from .arena import FRESH, Arena
 from .evaluate import emitter_table, gather, pull_up, push_down
 from .hierarchy import node_geometry
 from .hierarchy_clusters import build_cluster_tree
@@ -703,7 +703,7 @@ class SubsurfaceSolver:
         )  # fmt: skip
         return self._finish(sums, per_leaf), float(seconds[2])
 
-    def _sums(self, E_node, E_leaf, spare=False, arena=None):
+    def _sums(self, E_node, E_leaf, spare=False, arena=FRESH):
         """What the gathers add into, from ``E_node`` (n, 3), the irradiance
         pulled up to every node (``pull_up``) from ``E_leaf`` (L, 3): the
         sums at cluster receivers (n, 7, 3; all 7 coefficients) and at
@@ -713,19 +713,15 @@ class SubsurfaceSolver:
         precision (a mixed product is twice as slow), scaled to at most 1 so
         that none overflows or underflows it, that scale, and what
         ``gather`` needs for the irradiance that receivers see of cluster
-        emitters (their moments). The sums are in buffers of ``arena`` if
-        given."""
+        emitters (their moments). The sums are in buffers of ``arena``
+        (``arena.Arena``)."""
         peak = float(E_node.max(initial=0.0)) or 1.0
         E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
         moments = emitter_table(self.tree, self.geom, E_leaf, E_node, peak)
         emitters = moments, np.array([self.material.sigma_tr, self.material.z_r**2], dtype=lk.COEF_DTYPE)
         threads = compiled.THREADS if spare and compiled.ENABLED else 1
-        if arena is None:
-            acc = [np.zeros((self.tree.n_nodes, 7, 3)) for _ in range(threads)]
-            leaf = [np.zeros((self.tree.n_leaves, 1, 3)) for _ in range(threads)]
-        else:
-            acc = [arena.zeros(f"acc{i}", (self.tree.n_nodes, 7, 3), np.float64) for i in range(threads)]
-            leaf = [arena.zeros(f"leaf{i}", (self.tree.n_leaves, 1, 3), np.float64) for i in range(threads)]
+        acc = [arena.zeros(f"acc{i}", (self.tree.n_nodes, 7, 3), np.float64) for i in range(threads)]
+        leaf = [arena.zeros(f"leaf{i}", (self.tree.n_leaves, 1, 3), np.float64) for i in range(threads)]
         return acc, leaf, E_channels, peak, emitters
 
     def _gather(self, links, sums):

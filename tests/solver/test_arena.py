@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from addon.solver import Material, SubsurfaceSolver, compiled
-from addon.solver.arena import Arena, local
+from addon.solver.arena import FRESH, Arena
 
 from .meshes import ball, sun
 
@@ -73,7 +73,14 @@ def test_named_buffers_are_reused_and_grow():
     assert c.shape == (1000,) and arena.nbytes >= c.nbytes
     z = arena.zeros("y", (4, 4), np.float64)
     assert np.all(z == 0.0) and not np.shares_memory(z, c)
-    assert local(None, 3, np.int8).shape == (3,)
+
+
+def test_fresh_memory_has_the_arenas_interface():
+    a, b = FRESH.take("x", (4, 2), np.int32), FRESH.take("x", (4, 2), np.int32)
+    assert a.shape == (4, 2) and a.dtype == np.int32 and not np.shares_memory(a, b)
+    assert np.all(FRESH.zeros("y", 5, np.float64) == 0.0) and FRESH.local(3, bool).shape == (3,)
+    FRESH.release(FRESH.mark())
+    assert FRESH.nbytes == 0
 
 
 @pytest.mark.skipif(not compiled.ENABLED, reason="the kept buffers serve the compiled refinement rounds only")
