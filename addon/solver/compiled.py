@@ -2227,7 +2227,7 @@ def _rigid(x0, x1, x2, m0, m1, m2, y0, y1, y2, n0, n1, n2):
 # fmt: off
 @_jit
 def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, near_from, now, then, corners,
-              hist_corners, body, slack, z_r, z_v, sigma, limit, exact, out):
+              hist_corners, body, slack, whole, z_r, z_v, sigma, limit, exact, out):
 # fmt: on
     """``links.link_staleness``: ``links.staleness`` of each link, and for
     links that it finds stale, ``links.relative_staleness`` instead (near
@@ -2238,8 +2238,11 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
     node components (``links.components``); ``corners`` (9, L),
     ``hist_corners`` (9, rows L): leaf triangles; ``body`` (rows n) each
     node's rigid body since each row, ``slack`` (G, 2) theirs
-    (``rigid.bodies``; both empty: none), whose bound (``rigid.rigid_bound``)
-    stands in for the relative test where it is small enough. Unless
+    (``rigid.bodies``; both empty: none), whose bound stands in for the
+    relative test where it is small enough: ``whole`` (G, 2), each body's
+    for all its far and near links (``rigid.body_bound``), before the
+    link's ends are read,
+    then the link's own (``rigid.rigid_bound``). Unless
     ``exact``, a link whose distance and radii alone make it stale takes
     their part of the relative test as its score (still above ``limit``).
     Returns how many links the bodies' bound decided."""
@@ -2255,16 +2258,23 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
             if score <= limit:
                 out[i] = score
                 continue
+            at = position[i] if position.shape[0] else first + i
+            g = -1
+            if body.shape[0]:
+                g = body[row * n + a]
+                if g < 0 or g != body[row * n + b]:
+                    g = -1
+                elif whole[g, 1 if at >= near_from else 0] <= limit:
+                    out[i] = whole[g, 1 if at >= near_from else 0]
+                    decided += 1
+                    continue
             d = math.sqrt((centroid[a, 0] - centroid[b, 0]) ** 2 + (centroid[a, 1] - centroid[b, 1]) ** 2
                           + (centroid[a, 2] - centroid[b, 2]) ** 2)
             score = (3.0 / max(d, radius[a] + radius[b] + z_r) + sigma) * m
-            at = position[i] if position.shape[0] else first + i
-            if score > limit and body.shape[0]:
-                g = body[row * n + a]
-                if g >= 0 and g == body[row * n + b]:
-                    score = _rigid_bound(slack[g, 0], slack[g, 1], d, radius[a], radius[b], z_r, z_v, sigma,
-                                         at >= near_from)
-                    decided += score <= limit
+            if score > limit and g >= 0:
+                score = _rigid_bound(slack[g, 0], slack[g, 1], d, radius[a], radius[b], z_r, z_v, sigma,
+                                     at >= near_from)
+                decided += score <= limit
             if score > limit:
                 ta, tb = row * n + a, row * n + b
                 dist1, pa1, pb1, nn1 = _rigid(now[0, a], now[1, a], now[2, a], now[3, a], now[4, a], now[5, a],

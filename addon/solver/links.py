@@ -1077,8 +1077,9 @@ def link_staleness(
     run ``bounds``, at ``position`` (k,) in it (None: all of it, in order):
     from each end's motion (``staleness``; ``reach``: ``motion_reach``), and for links that this finds
     stale, from the ends' motion relative to each other: for links within
-    one rigid body of ``bodies`` (``History.bodies``), the body's bound
-    (``rigid.rigid_bound``) if it is within ``limit``, else
+    one rigid body of ``bodies`` (``History.bodies``), the bound of every
+    link of the body (``rigid.body_bound``) or the link's own
+    (``rigid.rigid_bound``), the first within ``limit``, else
     ``relative_staleness`` (cluster receivers' gradients then follow the
     pair's turn, ``turn_gradients``). ``corners`` (9, L) float32: the leaf
     triangles now (a row of ``History.corners``). Unless ``exact``, a link
@@ -1087,6 +1088,7 @@ def link_staleness(
     (what a budget ranks by wants them ``exact``). Returns the scores and how
     many of them are a body's bound."""
     body, slack = (np.zeros(0, np.int32), np.zeros((0, 2))) if bodies is None else bodies[:2]
+    whole = rigid.body_bound(slack, geom.radius.max(initial=0.0), material)
     if compiled.ENABLED:
         z_r, z_v, sigma = float(material.z_r.min()), float(material.z_v.max()), float(material.sigma_tr.max())
         now = components(geom, np.float32)
@@ -1098,14 +1100,24 @@ def link_staleness(
             decided.append(compiled.staleness(
                 reach, motion, geom.radius, geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
                 given[lo:hi] if given.size else given, lo, int(bounds[4]), now, then, corners,
-                hist_corners, body, slack, z_r, z_v, sigma, float(limit), exact, score[lo:hi],
+                hist_corners, body, slack, whole, z_r, z_v, sigma, float(limit), exact, score[lo:hi],
             ))  # fmt: skip
 
         compiled.parallel_map(part, r.shape[0], compiled.piece_size(r.shape[0], 1 << 16))
         return score, sum(decided)
-    score = staleness(geom, motion, reach, r, e, epoch, material, limit)
-    k = np.flatnonzero(score > limit)
+    score, close = _staleness(geom, motion, reach, r, e, epoch, material, limit)
     decided = 0
+    if close.size and whole.size:
+        n = geom.radius.shape[0]
+        row = epoch[close].astype(np.int64) * n
+        g = body[row + r[close]]
+        one = (g >= 0) & (g == body[row + e[close]])
+        at = close if position is None else position[close]
+        bound = whole[np.maximum(g, 0), (at >= bounds[4]).astype(np.int64)]
+        one &= bound <= limit
+        score[close[one]] = bound[one]
+        decided = int(np.count_nonzero(one))
+    k = np.flatnonzero(score > limit)
     at = k if position is None else position[k]
     if k.size and body.size:
         n = geom.radius.shape[0]
@@ -1117,7 +1129,7 @@ def link_staleness(
         args = (slack[g[one]], d, geom.radius[ri], geom.radius[ei], material, at[one] >= bounds[4])
         bound = rigid.rigid_bound(*args)
         by_body = bound <= limit
-        decided = int(np.count_nonzero(by_body))
+        decided += int(np.count_nonzero(by_body))
         score[k[one[by_body]]] = bound[by_body]
         rest = np.ones(k.size, dtype=bool)
         rest[one[by_body]] = False
@@ -1135,13 +1147,19 @@ def staleness(geom, motion, reach, r, e, epoch, material, limit):
     radii plus z_r). Values that cannot exceed ``limit`` are left at a bound
     (d at its least, and then each node's largest motion over the rows,
     ``reach``: ``motion_reach``)."""
+    return _staleness(geom, motion, reach, r, e, epoch, material, limit)[0]
+
+
+def _staleness(geom, motion, reach, r, e, epoch, material, limit):
+    """``staleness``, and the links (indices) that both of its bounds left
+    to the test by distance."""
     n = motion.shape[1]
     z, sigma = float(material.z_r.min()), float(material.sigma_tr.max())
     # First the bound: most links of a pose end where nothing moved.
     out = np.take(reach, r) + np.take(reach, e)
     idx = np.flatnonzero(out > limit)
     if idx.size == 0:
-        return out
+        return out, idx
     ri, ei = np.take(r, idx), np.take(e, idx)
     row = np.take(epoch, idx).astype(np.int64) * n
     flat = motion.ravel()
@@ -1151,7 +1169,7 @@ def staleness(geom, motion, reach, r, e, epoch, material, limit):
     close = np.flatnonzero(bound > limit)
     if close.size:
         out[idx[close]] = _log_derivative(geom, np.take(ri, close), np.take(ei, close), material) * m[close]
-    return out
+    return out, idx[close]
 
 
 def relative_staleness(geom, corners, history, r, e, epoch, material, near, limit=None):

@@ -169,3 +169,25 @@ def rigid_bound(slack, d, radius_r, radius_e, material, near):
     m = 4.0 * delta + z_v * (2.0 * (nu * (d + 2.0 * delta) + w) / scale + 2.0 * nu + nu * nu)
     m = m + np.where(near, np.maximum(2.0 * delta, nu * (d + radius_e + 3.0 * delta) + w), 0.0)
     return (3.0 / scale + sigma) * m
+
+
+
+def body_bound(slack, extent, material):
+    """``rigid_bound`` of every link within each body of ``slack`` (G, 2)
+    at once, whatever its ends' distance and radii, for a mesh whose nodes
+    all lie within ``extent`` mm of one point (distances and radii at most
+    twice that): (G, 2), for far links and for near ones. The scale is at
+    least ``z_r`` and the distance at most the scale; a near link's corner
+    term is split into its part in ``nu d``, which the scale's ``3 / d``
+    bounds by ``3 nu``, and the rest. What the staleness takes for a body
+    small enough before it reads a link's ends: a Suzanne pose's bodies'
+    far links (their normals' slack, 5e-5 to 1e-4, times the mesh's span
+    leaves the near links' bound above the limit)."""
+    delta, nu = slack[:, 0], slack[:, 1]
+    z_r, z_v, sigma = float(material.z_r.min()), float(material.z_v.max()), float(material.sigma_tr.max())
+    reach = 2.0 * float(extent)
+    w = 2.0 * delta * (1.0 + nu)
+    far = (3.0 / z_r + sigma) * (4.0 * delta + z_v * (2.0 * nu + 2.0 * (2.0 * nu * delta + w) / z_r + 2.0 * nu + nu * nu))
+    corner = np.maximum(2.0 * delta, nu * (reach + 3.0 * delta) + w)
+    near = far + (3.0 / z_r + sigma) * corner + nu * (3.0 + sigma * reach)
+    return np.stack([far, near], axis=1)

@@ -104,6 +104,30 @@ def test_the_bound_is_at_least_the_per_link_test():
     assert np.all(bound >= exact - 1e-6), (bound - exact).min()
 
 
+def test_the_bound_of_a_whole_body_is_at_least_each_links():
+    """``rigid.body_bound`` is at least ``rigid.rigid_bound`` for any far
+    or near link a body can hold (distance and radii up to twice the
+    extent), and for a body with the slack of a Suzanne pose's (normals off
+    by 5e-5) the far links' is within half the staleness limit (0.02) of
+    the Blender default's tolerance."""
+    rng = np.random.default_rng(7)
+    extent = 50.0
+    slack = np.c_[10.0 ** rng.uniform(-7, -2, 40), 10.0 ** rng.uniform(-8, -3, 40)]
+    whole = rigid.body_bound(slack, extent, MARBLE)
+    assert whole.shape == (40, 2) and np.all(whole[:, 1] >= whole[:, 0])
+    k = 20000
+    g = rng.integers(0, 40, k)
+    # Distances from 0 to the mesh's span, half of them below a mean free path.
+    d = np.where(rng.random(k) < 0.5, rng.uniform(0, 0.5, k), rng.uniform(0, 2 * extent, k))
+    radius_r, radius_e = rng.uniform(0, 2 * extent, (2, k)) * rng.choice([1e-3, 1.0], (2, k))
+    for near in (0, 1):
+        bound = rigid.rigid_bound(slack[g], d, radius_r, radius_e, MARBLE, np.full(k, near == 1))
+        assert np.all(whole[g, near] >= bound), (bound - whole[g, near]).max()
+        close = np.argmax(bound / whole[g, near])
+        assert bound[close] > 0.3 * whole[g[close], near]  # not looser than it must be by much
+    assert rigid.body_bound(np.array([[1.3e-5, 5e-5]]), 55.0, MARBLE)[0, 0] < 0.5 * 0.02
+
+
 @pytest.mark.parametrize("kernels", [True, False])
 def test_no_bodies_where_nothing_moved_rigidly(monkeypatch, kernels):
     """A mesh that stays or stretches everywhere has no bodies."""
