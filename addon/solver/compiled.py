@@ -2654,7 +2654,7 @@ def _pair_frame(src, i, j, pick):
 
 # fmt: off
 @_jit
-def turn_gradients(r, e, dead, moved, now, then, min_sine, body, rotation, coef, bad, first, last):
+def turn_gradients(r, e, dead, moved, now, then, min_sine, body, rotation, score, limit, coef, bad, first, last):
 # fmt: on
     """``links.turn_gradients`` for cluster-receiver links [first, last):
     the position and normal gradients in ``coef`` (7, 3, k) of live links
@@ -2662,13 +2662,15 @@ def turn_gradients(r, e, dead, moved, now, then, min_sine, body, rotation, coef,
     frame (``_pair_frame``) in ``then`` (7, n) to that in ``now`` (7, n),
     or, for links within one rigid body of ``body`` (n,) (empty: none), by
     the body's ``rotation`` (G, 3, 3); ``bad[i]`` where the frame is not
-    defined well enough (sine below ``min_sine``) to turn them. Frames and
-    rotation in scalars, not small arrays (which stay in memory)."""
+    defined well enough (sine below ``min_sine``) to turn them. Links whose
+    ``score`` exceeds ``limit`` (empty: none) are left. Frames and rotation
+    in scalars, not small arrays (which stay in memory)."""
     F = np.float64
+    scored = score.shape[0] > 0
     for i in range(first, last):
         bad[i] = False
         a, b = r[i], e[i]
-        if dead[i] or not (moved[a] or moved[b]):
+        if dead[i] or not (moved[a] or moved[b]) or (scored and score[i] > limit):
             continue
         g = body[a] if body.shape[0] else -1
         if g >= 0 and g == body[b]:

@@ -1218,7 +1218,7 @@ def relative_staleness(geom, corners, history, r, e, epoch, material, near, limi
 MIN_FRAME_SINE = 0.1
 
 
-def turn_gradients(links, now, then, moved, body=None, rotation=None):
+def turn_gradients(links, now, then, moved, body=None, rotation=None, stale=None):
     """Turn the position and normal gradients of ``links``' cluster-receiver
     links (runs 0 and 1) that have an end ``moved`` (n,) bool, in place, by
     the rotation that takes each link's pair frame in ``then`` to its pair
@@ -1233,6 +1233,9 @@ def turn_gradients(links, now, then, moved, body=None, rotation=None):
     (``relative_staleness``). Links within one rigid body of ``body`` (n,)
     int32 (``History.bodies``, since ``then``; None: none) turn by the
     body's ``rotation`` (G, 3, 3) instead, what their frames would give.
+    ``stale``: None, or the links' staleness (k,) and the limit above which
+    a link is stale, to leave those links unturned (their coefficients are
+    to be recomputed).
 
     Returns (kc,) bool: the links whose frame is too ill-defined to turn
     them (``MIN_FRAME_SINE``); they are to be recomputed.
@@ -1244,14 +1247,18 @@ def turn_gradients(links, now, then, moved, body=None, rotation=None):
     r, e, dead, coef = links.recv[:kc], links.emit[:kc], links.dead[:kc], links.cluster_coef
     if body is None:
         body, rotation = np.zeros(0, dtype=np.int32), np.zeros((0, 3, 3))
+    score, limit = (np.zeros(0), 0.0) if stale is None else (stale[0][:kc], float(stale[1]))
     if compiled.ENABLED:
 
         def part(lo, hi):
-            compiled.turn_gradients(r, e, dead, moved, now, then, MIN_FRAME_SINE, body, rotation, coef, bad, lo, hi)
+            compiled.turn_gradients(
+                r, e, dead, moved, now, then, MIN_FRAME_SINE, body, rotation, score, limit, coef, bad, lo, hi
+            )
 
         compiled.parallel_map(part, kc, compiled.piece_size(kc))
         return bad
-    k = np.flatnonzero(~dead & (moved[r] | moved[e]))
+    live = ~dead & (moved[r] | moved[e])
+    k = np.flatnonzero(live if stale is None else live & ~(score > limit))
     if body.size:
         g = body[r[k]]
         one = (g >= 0) & (g == body[e[k]])

@@ -374,14 +374,17 @@ class SubsurfaceSolver:
         if self._moved:
             # Kept links to cluster receivers turn their gradients with their
             # ends (within a rigid body since the last solve, with it); those
-            # that cannot turn are stale.
+            # that cannot turn are stale. Without a budget the stale ones are
+            # all recomputed: they are left as they are (60% of a Suzanne
+            # pose's turns).
             now, then = lk.components(self.geom), np.ascontiguousarray(history.data[:, history.rows - 1])
             moved = np.any(lk.components(self.geom, np.float32) != then, axis=0)
             body, _, rotation = bodies
             n = self.tree.n_nodes
             last = body[(history.rows - 1) * n : history.rows * n]
             for p, sc in zip(parts, score, strict=True):
-                bad = np.flatnonzero(lk.turn_gradients(p, now, then, moved, last, rotation))
+                left = (sc, limit) if self.update_budget is None else None
+                bad = np.flatnonzero(lk.turn_gradients(p, now, then, moved, last, rotation, left))
                 sc[bad] = np.maximum(sc[bad], 2.0 * limit)
         return self._relink_scored(parts, score, E_node)
 

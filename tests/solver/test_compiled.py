@@ -781,6 +781,24 @@ def test_turned_gradients_match(monkeypatch):
     assert not np.allclose(coef_a, links.cluster_coef)
     np.testing.assert_allclose(coef_a, coef_b, rtol=1e-5, atol=1e-6 * np.abs(coef_b).max())
 
+    # Given their staleness, the stale links are left as they were and the
+    # others turn as before.
+    kc = int(links.bounds[2])
+    score = np.zeros(links.recv.shape[0])
+    score[: kc : 3] = 1.0
+
+    def turned_fresh():
+        copy = dataclasses.replace(links, cluster_coef=links.cluster_coef.copy())
+        return copy.cluster_coef, lk.turn_gradients(copy, lk.components(s.geom), then, moved, stale=(score, 0.5))
+
+    stale = score[:kc] > 0.5
+    before = links.cluster_coef[:, :, :kc]
+    assert not np.allclose(coef_a[:, :, :kc][:, :, stale], before[:, :, stale])  # they would turn
+    for (coef, bad), ref in zip(both(monkeypatch, turned_fresh), (coef_a, coef_b), strict=True):
+        assert np.array_equal(coef[:, :, :kc][:, :, stale], before[:, :, stale])
+        assert np.array_equal(coef[:, :, :kc][:, :, ~stale], ref[:, :, :kc][:, :, ~stale])
+        assert not bad[stale].any() and np.array_equal(bad[~stale], bad_a[~stale])
+
 
 @pytest.mark.parametrize("threads", [1, 2, 4])
 def test_parallel_pieces_are_equal_and_a_multiple_of_the_threads(monkeypatch, threads):
