@@ -171,7 +171,6 @@ def rigid_bound(slack, d, radius_r, radius_e, material, near):
     return (3.0 / scale + sigma) * m
 
 
-
 def body_bound(slack, extent, material):
     """``rigid_bound`` of every link within each body of ``slack`` (G, 2)
     at once, whatever its ends' distance and radii, for a mesh whose nodes
@@ -187,7 +186,8 @@ def body_bound(slack, extent, material):
     z_r, z_v, sigma = float(material.z_r.min()), float(material.z_v.max()), float(material.sigma_tr.max())
     reach = 2.0 * float(extent)
     w = 2.0 * delta * (1.0 + nu)
-    far = (3.0 / z_r + sigma) * (4.0 * delta + z_v * (2.0 * nu + 2.0 * (2.0 * nu * delta + w) / z_r + 2.0 * nu + nu * nu))
+    kappa = 3.0 / z_r + sigma
+    far = kappa * (4.0 * delta + z_v * (2.0 * nu + 2.0 * (2.0 * nu * delta + w) / z_r + 2.0 * nu + nu * nu))
     corner = np.maximum(2.0 * delta, nu * (reach + 3.0 * delta) + w)
-    near = far + (3.0 / z_r + sigma) * corner + nu * (3.0 + sigma * reach)
+    near = far + kappa * corner + nu * (3.0 + sigma * reach)
     return np.stack([far, near], axis=1)

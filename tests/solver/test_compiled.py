@@ -785,7 +785,7 @@ def test_turned_gradients_match(monkeypatch):
     # others turn as before.
     kc = int(links.bounds[2])
     score = np.zeros(links.recv.shape[0])
-    score[: kc : 3] = 1.0
+    score[:kc:3] = 1.0
 
     def turned_fresh():
         copy = dataclasses.replace(links, cluster_coef=links.cluster_coef.copy())
