@@ -2239,10 +2239,10 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
     ``hist_corners`` (9, rows L): leaf triangles; ``body`` (rows n) each
     node's rigid body since each row, ``slack`` (G, 2) theirs
     (``rigid.bodies``; both empty: none), whose bound stands in for the
-    relative test where it is small enough: ``whole`` (G, 2), each body's
-    for all its far and near links (``rigid.body_bound``), before the
-    link's ends are read,
-    then the link's own (``rigid.rigid_bound``). Unless
+    relative test where it is small enough: first ``whole`` (G, 2), each
+    body's for all its far and all its near links (``rigid.body_bound``),
+    before the link's ends are read, then the link's own
+    (``rigid.rigid_bound``). Unless
     ``exact``, a link whose distance and radii alone make it stale takes
     their part of the relative test as its score (still above ``limit``).
     Returns how many links the bodies' bound decided."""
