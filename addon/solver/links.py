@@ -963,7 +963,9 @@ class History:
         renumber[: self.rows] = np.cumsum(used) - 1
         for p in parts:
             # Dead links' rows may be gone: they take row 0 (and count for nothing).
-            if compiled.ENABLED:
+            if keep.size == 1:
+                p.epoch.fill(0)  # one row left (a whole-mesh update's): every epoch is 0
+            elif compiled.ENABLED:
                 compiled.parallel_map(lambda lo, hi, p=p: compiled.renumber_epochs(p.epoch, p.dead, renumber, lo, hi),
                                       p.epoch.shape[0], compiled.piece_size(p.epoch.shape[0], 1 << 20))  # fmt: skip
             else:
