@@ -835,9 +835,12 @@ def warm_up():
                     s.update_geometry(cap)
                     s.face_radiosity(E)
                     lk.concatenate(s._links)
-            # A full history's turnover, which takes many updates to reach.
+            # A full history's turnover, which takes many updates to reach,
+            # and the renumbering of epochs when rows go but more than one
+            # stays (the sequence above leaves one).
             one, none = np.zeros(1, np.int64), np.zeros(1, bool)
             compiled.oldest_links(np.zeros(1, np.uint8), none, one, one, none, 0, none.copy(), 0, 1)
+            compiled.renumber_epochs(np.zeros(1, np.uint8), none, np.zeros(256, np.uint8), 0, 1)
             lights = [Light("POINT", np.ones(3), position=np.array([200.0, 0.0, 0.0])), Light("SUN", np.ones(3))]
             face_irradiance(v, f, lights, None, 1.3)
         except Exception as exc:
