@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import compiled
+from .arena import FRESH
 from .mesh import DEGENERATE_AREA
 
 
@@ -206,10 +207,11 @@ class NodeGeometry:
         return self._components["far"]
 
 
-def node_geometry(tree, triangles):
+def node_geometry(tree, triangles, arena=FRESH):
     """Bottom-up node geometry from leaf triangles (L, 3, 3) in triangle order
     (mm), vectorised: prefix sums over the tree order for the sums, and one
-    pass per depth for the radii.
+    pass per depth for the radii. The compiled kernels' sums are buffers of
+    ``arena`` (``arena.Arena``).
 
     Returns
     -------
@@ -217,7 +219,7 @@ def node_geometry(tree, triangles):
     """
     tri = np.take(triangles, tree.order, axis=0)
     if compiled.ENABLED:
-        return _compiled_geometry(tree, np.ascontiguousarray(tri, dtype=np.float64))
+        return _compiled_geometry(tree, np.ascontiguousarray(tri, dtype=np.float64), arena)
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     a = 0.5 * np.linalg.norm(cross, axis=1)
     c = tri.mean(axis=1)
@@ -289,11 +291,11 @@ def node_geometry(tree, triangles):
     return NodeGeometry(area, centroid, normal, flatness, radius, second, spread)
 
 
-def _compiled_geometry(tree, tri):
+def _compiled_geometry(tree, tri, arena):
     """``node_geometry`` by the compiled kernels: leaf sums, summed up the
     tree, then each node's geometry (nodes shared between threads)."""
     n, L = tree.n_nodes, tree.n_leaves
-    sums, leaf = np.empty((n, 16)), np.empty((8, L))
+    sums, leaf = arena.take("node sums", (n, 16), np.float64), arena.take("leaf sums", (8, L), np.float64)
     compiled.parallel_map(lambda lo, hi: compiled.leaf_sums(tri, DEGENERATE_AREA, lo, hi, sums, leaf), L)
     compiled.sum_up(sums, tree.child_ptr, tree.children, L)
     geom = NodeGeometry(*(np.empty(shape) for shape in (n, (n, 3), (n, 3), n, n, (n, 6), n)))
