@@ -2341,6 +2341,41 @@ def leaf_sums(tri, degenerate, first, last, sums, leaf):
 
 
 @_jit
+def component_rows(centroid, normal, radius, out, lo, hi):
+    """``hierarchy.NodeGeometry.components`` for nodes [lo, hi): centroid,
+    normal and radius as the rows of ``out`` (7, n), of its dtype."""
+    for i in range(lo, hi):
+        for c in range(3):
+            out[c, i] = centroid[i, c]
+            out[3 + c, i] = normal[i, c]
+        out[6, i] = radius[i]
+
+
+@_jit
+def far_rows(centroid, normal, area, second, t64, t32, lo, hi):
+    """``hierarchy.NodeGeometry.far_table`` for nodes [lo, hi): the centroid
+    in ``t64`` (n, 8) columns 0-2; the normal, area and second moment in
+    ``t32`` (n, 16) (the same memory) columns 6-8, 9 and 10-15."""
+    for i in range(lo, hi):
+        for c in range(3):
+            t64[i, c] = centroid[i, c]
+            t32[i, 6 + c] = normal[i, c]
+        t32[i, 9] = area[i]
+        for c in range(6):
+            t32[i, 10 + c] = second[i, c]
+
+
+@_jit
+def oracle_rows(centroid, radius, area, is_leaf, spread, out, lo, hi):
+    """``links._Single.table`` for nodes [lo, hi) into ``out`` (n, 8)
+    float32: centroid, radius, area, leaf flag, normal spread."""
+    for i in range(lo, hi):
+        for c in range(3):
+            out[i, c] = centroid[i, c]
+        out[i, 3], out[i, 4], out[i, 5], out[i, 6] = radius[i], area[i], is_leaf[i], spread[i]
+
+
+@_jit
 def sum_up(sums, child_ptr, children, n_leaves):
     """Each internal node's ``sums`` row as the sum of its children's
     (children come before their parent in node order)."""

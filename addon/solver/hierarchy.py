@@ -185,8 +185,13 @@ class NodeGeometry:
         node, several times an update (made once per geometry and type)."""
         key = np.dtype(dtype).str
         if key not in self._components:
-            rows = np.concatenate([self.centroid.T, self.normal.T, self.radius[None]])
-            self._components[key] = rows.astype(dtype, copy=False)
+            if compiled.ENABLED:
+                rows = np.empty((7, self.radius.shape[0]), dtype)
+                args = (self.centroid, self.normal, self.radius, rows)
+                compiled.parallel_map(lambda lo, hi: compiled.component_rows(*args, lo, hi), rows.shape[1])
+            else:
+                rows = np.concatenate([self.centroid.T, self.normal.T, self.radius[None]]).astype(dtype, copy=False)
+            self._components[key] = rows
         return self._components[key]
 
     def far_table(self):
@@ -201,8 +206,12 @@ class NodeGeometry:
             skip = (-buf.ctypes.data % 64) // 8
             t64 = buf[skip : skip + n * 8].reshape(n, 8)
             t32 = t64.view(np.float32)
-            t64[:, :3] = self.centroid
-            t32[:, 6:9], t32[:, 9], t32[:, 10:] = self.normal, self.area, self.second_moment
+            if compiled.ENABLED:
+                args = (self.centroid, self.normal, self.area, self.second_moment, t64, t32)
+                compiled.parallel_map(lambda lo, hi: compiled.far_rows(*args, lo, hi), n)
+            else:
+                t64[:, :3] = self.centroid
+                t32[:, 6:9], t32[:, 9], t32[:, 10:] = self.normal, self.area, self.second_moment
             self._components["far"] = t64, t32
         return self._components["far"]
 

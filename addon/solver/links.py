@@ -535,8 +535,12 @@ class _Single:
             buf = np.zeros(n * 8 + 8, dtype=np.float32)
             skip = (-buf.ctypes.data % 32) // 4
             t = buf[skip : skip + n * 8].reshape(n, 8)
-            t[:, :3], t[:, 3], t[:, 4] = self.centroid, self.radius, self.area
-            t[:, 5], t[:, 6] = is_leaf, self.normal_spread
+            if compiled.ENABLED:
+                args = (self.centroid, self.radius, self.area, is_leaf, self.normal_spread, t)
+                compiled.parallel_map(lambda lo, hi: compiled.oracle_rows(*args, lo, hi), n)
+            else:
+                t[:, :3], t[:, 3], t[:, 4] = self.centroid, self.radius, self.area
+                t[:, 5], t[:, 6] = is_leaf, self.normal_spread
             self._table = t
         return self._table
 

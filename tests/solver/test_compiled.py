@@ -13,7 +13,7 @@ import pytest
 import addon.solver.links as lk
 from addon.solver import Material, SubsurfaceSolver, compiled, form_factor
 from addon.solver.evaluate import emitter_table, gather, pull_up, push_down
-from addon.solver.hierarchy import node_geometry
+from addon.solver.hierarchy import NodeGeometry, node_geometry
 from addon.solver.hierarchy_clusters import build_cluster_tree
 
 from .configs import near_field
@@ -309,6 +309,20 @@ def test_gather_with_moments_matches(monkeypatch, c):
         np.testing.assert_allclose(a, b, rtol=1e-5)
         plain = gather(recv, emit, rows, E, np.zeros((n, c, 3)), s)
         assert np.abs(a - plain).max() > 1e-2 * np.abs(plain).max()
+
+
+def test_node_tables_match(monkeypatch, scene):
+    """The rows the kernels read of each node (``NodeGeometry.components``
+    in both precisions, ``far_table``, the oracle's table), byte for byte."""
+    _, _, tree, g = scene
+
+    def tables():
+        fresh = NodeGeometry(g.area, g.centroid, g.normal, g.flatness, g.radius, g.second_moment, g.normal_spread)
+        oracle = lk.oracle_geometry(fresh, lk.Oracle.from_tolerance(0.1)).table(tree.is_leaf)
+        return [fresh.components(), fresh.components(np.float32), *fresh.far_table(), oracle]
+
+    a, b = both(monkeypatch, tables)
+    assert all(x.dtype == y.dtype and x.tobytes() == y.tobytes() for x, y in zip(a, b, strict=True))
 
 
 @pytest.mark.parametrize("hierarchy", ["clusters", "subdivision"])
