@@ -8,7 +8,6 @@ import itertools
 import numpy as np
 
 from . import compiled
-from .arena import FRESH
 
 # Links per chunk of the sorted gather, divided by the coefficients per link.
 _CHUNK = 1 << 16
@@ -212,11 +211,11 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None, emitters=
     return out
 
 
-def push_down(tree, geom, acc, leaf_normal, arena=FRESH):
+def push_down(tree, geom, acc, leaf_normal):
     """Radiosity at every leaf (L, 3) from the far-link sums at nodes
     ``acc`` (n, 7, 3) (value, position gradient, normal gradient), of which
     only the internal nodes' are read (leaves receive their own links
-    directly); with the compiled kernels, in a buffer of ``arena``.
+    directly).
 
     A leaf at x with normal N receives, from each ancestor a,
     ``v_a + g_a.(x - x_a) + h_a.(N - N_a)``; the terms that depend on the
@@ -226,8 +225,7 @@ def push_down(tree, geom, acc, leaf_normal, arena=FRESH):
     if n == L:
         return np.zeros((L, 3))
     if compiled.ENABLED:
-        out = arena.take("push down", (L, 3), np.float64)
-        return compiled.push_down(tree.parent, geom.centroid, geom.normal, acc, leaf_normal, out)
+        return compiled.push_down(tree.parent, geom.centroid, geom.normal, acc, leaf_normal, np.empty((L, 3)))
     inner = acc[L:]
     xN = np.concatenate([geom.centroid[L:], geom.normal[L:]], axis=1)
     const = inner[:, 0] - np.einsum("njc,nj->nc", inner[:, 1:7], xN)

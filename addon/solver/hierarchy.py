@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import compiled
-from .arena import FRESH
 from .mesh import DEGENERATE_AREA
 
 
@@ -216,11 +215,10 @@ class NodeGeometry:
         return self._components["far"]
 
 
-def node_geometry(tree, triangles, arena=FRESH):
+def node_geometry(tree, triangles):
     """Bottom-up node geometry from leaf triangles (L, 3, 3) in triangle order
     (mm), vectorised: prefix sums over the tree order for the sums, and one
-    pass per depth for the radii. The compiled kernels' sums are buffers of
-    ``arena`` (``arena.Arena``).
+    pass per depth for the radii.
 
     Returns
     -------
@@ -228,7 +226,7 @@ def node_geometry(tree, triangles, arena=FRESH):
     """
     tri = np.take(triangles, tree.order, axis=0)
     if compiled.ENABLED:
-        return _compiled_geometry(tree, np.ascontiguousarray(tri, dtype=np.float64), arena)
+        return _compiled_geometry(tree, np.ascontiguousarray(tri, dtype=np.float64))
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     a = 0.5 * np.linalg.norm(cross, axis=1)
     c = tri.mean(axis=1)
@@ -300,11 +298,11 @@ def node_geometry(tree, triangles, arena=FRESH):
     return NodeGeometry(area, centroid, normal, flatness, radius, second, spread)
 
 
-def _compiled_geometry(tree, tri, arena):
+def _compiled_geometry(tree, tri):
     """``node_geometry`` by the compiled kernels: leaf sums, summed up the
     tree, then each node's geometry (nodes shared between threads)."""
     n, L = tree.n_nodes, tree.n_leaves
-    sums, leaf = arena.take("node sums", (n, 16), np.float64), arena.take("leaf sums", (8, L), np.float64)
+    sums, leaf = np.empty((n, 16)), np.empty((8, L))
     compiled.parallel_map(lambda lo, hi: compiled.leaf_sums(tri, DEGENERATE_AREA, lo, hi, sums, leaf), L)
     compiled.sum_up(sums, tree.child_ptr, tree.children, L)
     geom = NodeGeometry(*(np.empty(shape) for shape in (n, (n, 3), (n, 3), n, n, (n, 6), n)))

@@ -1010,13 +1010,12 @@ class History:
             count += s.shape[0]
         return body.ravel(), np.concatenate(slack), np.concatenate(rotation)
 
-    def motion(self, geom, material, arena=FRESH):
+    def motion(self, geom, material):
         """How far each node has moved since each row (rows, n), mm: centroid
-        shift, radius change, and the poles' shift from its normal's turn
-        (with the compiled kernels, a buffer of ``arena``)."""
+        shift, radius change, and the poles' shift from its normal's turn."""
         if compiled.ENABLED:
             now, n = components(geom), geom.centroid.shape[0]
-            out = arena.take("motion", (self.data.shape[1], n), np.float64)[: self.rows]
+            out = np.empty((self.rows, n))
             args = (now, self.data, self.rows, float(material.z_v.max()), out)
             compiled.parallel_map(lambda lo, hi: compiled.motion(*args, lo, hi), n)
             return out
@@ -1077,10 +1076,9 @@ def motion_reach(motion, material):
     return (3.0 / float(material.z_r.min()) + float(material.sigma_tr.max())) * motion.max(axis=0)
 
 
-# fmt: off
-def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position, bounds, material, limit, bodies=None,
-                   exact=True, out=None):
-    # fmt: on
+def link_staleness(
+    geom, corners, history, motion, reach, r, e, epoch, position, bounds, material, limit, bodies=None, exact=True
+):
     """Staleness (k,) of links (r, e, epoch (k,) each) of a ``Links`` with
     run ``bounds``, at ``position`` (k,) in it (None: all of it, in order):
     from each end's motion (``staleness``; ``reach``: ``motion_reach``), and for links that this finds
@@ -1093,9 +1091,8 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
     triangles now (a row of ``History.corners``). Unless ``exact``, a link
     that the relative test's change of distance and radii alone makes stale
     scores that part of it: the stale links are the same, their scores lower
-    (what a budget ranks by wants them ``exact``). Returns the scores (in
-    ``out`` (k,) float64 if given) and how many of them are a body's
-    bound."""
+    (what a budget ranks by wants them ``exact``). Returns the scores and how
+    many of them are a body's bound."""
     body, slack = (np.zeros(0, np.int32), np.zeros((0, 2))) if bodies is None else bodies[:2]
     whole = rigid.body_bound(slack, geom.radius.max(initial=0.0), material)
     if compiled.ENABLED:
@@ -1103,7 +1100,7 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
         now = components(geom, np.float32)
         then, hist_corners = history.data.reshape(7, -1), history.corners.reshape(9, -1)
         given = np.zeros(0, np.int64) if position is None else position
-        score, decided = np.empty(r.shape[0]) if out is None else out, []
+        score, decided = np.empty(r.shape[0]), []
 
         def part(lo, hi):
             decided.append(compiled.staleness(
@@ -1115,9 +1112,6 @@ def link_staleness(geom, corners, history, motion, reach, r, e, epoch, position,
         compiled.parallel_map(part, r.shape[0], compiled.piece_size(r.shape[0], 1 << 16))
         return score, sum(decided)
     score, close = _staleness(geom, motion, reach, r, e, epoch, material, limit)
-    if out is not None:
-        out[:] = score
-        score = out
     decided = 0
     if close.size and whole.size:
         n = geom.radius.shape[0]

@@ -90,11 +90,9 @@ class SubsurfaceSolver:
     stats : dict
         Figures from the last solve: faces, leaves, nodes, links (far, near),
         candidates tested, recomputed coefficients, seconds per phase, and
-        the bytes of the buffers kept between solves (``scratch_bytes``,
-        ``arena.Arena``: on the fly, the largest refinement round's arrays;
-        otherwise also the arrays per node, leaf or link that every update
-        makes again; they spare each solve the page faults of fresh
-        memory).
+        the bytes of the buffers the on-the-fly mode keeps between solves
+        (``scratch_bytes``, ``arena.Arena``: the largest refinement round's
+        arrays; they spare each solve the page faults of fresh memory).
     face_groups : bool
         Whether the cluster tree was built within ``face_groups``.
     update_budget : int or None
@@ -198,7 +196,7 @@ class SubsurfaceSolver:
             vmm = self.subdivision.vertices(vmm)
         self._leaf_vertices_mm = vmm
         self._triangles_mm = np.take(vmm, self._leaf_faces, axis=0)
-        self.geom = node_geometry(self.tree, self._triangles_mm, self._kept)
+        self.geom = node_geometry(self.tree, self._triangles_mm)
         self._corner_planes = None
         self._leaf_normal = lk._unit(self.geom.normal[: self.tree.n_leaves])
 
@@ -252,11 +250,9 @@ class SubsurfaceSolver:
             else:
                 store = links.leaf_coef[None]
                 at = slice(lo - kc, hi - kc) if whole else idx - kc
-            # Whole runs are written in place; subsets through a kept buffer
-            # of the store's type (so the kernels see the types warm_up
-            # compiled; fresh memory cost a pose of Suzanne 2-4K page faults).
-            shape = (store.shape[0], 3, r.size)
-            out = store[:, :, at] if whole else self._arena.take("coefficients", shape, store.dtype)
+            # Whole runs are written in place; subsets through a copy of the
+            # store's type (so the kernels see the types warm_up compiled).
+            out = store[:, :, at] if whole else np.empty((store.shape[0], 3, r.size), dtype=store.dtype)
             if run == 4:
                 spacing = self._spacing()
                 tol = self.oracle.form_factor_tolerance
@@ -273,13 +269,6 @@ class SubsurfaceSolver:
                 links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
             seconds[run == 4] += time.perf_counter() - t
         return seconds
-
-    @property
-    def _kept(self):
-        """Where a solve's arrays per node or leaf go that every update
-        makes again: buffers kept between solves (fresh memory cost a pose of
-        Suzanne 1-2K page faults), but on the fly fresh (its least memory)."""
-        return FRESH if self.mode == "on-the-fly" else self._arena
 
     def _spacing(self):
         """The near links' sample spacing, mm, for ``near_field`` (None: the
@@ -351,7 +340,7 @@ class SubsurfaceSolver:
         if not self._moved and scores is not None and all(scores.get(id(p), (None,))[0] is p for p in parts):
             # Nothing moved since the last solve, which kept its scores.
             return self._relink_scored(parts, [scores[id(p)][1] for p in parts], E_node)
-        rows = history.motion(self.geom, self.material, self._arena)
+        rows = history.motion(self.geom, self.material)
         motion = (rows, lk.motion_reach(rows, self.material))
         if self.update_budget is None:
             if sum(p.count for p in parts) > _REGROWTH * self._linked:
@@ -379,7 +368,7 @@ class SubsurfaceSolver:
                 return self._relink_scored(parts, None, E_node)
         bodies, rows = self._bodies(parts) if self._moved else (None, 0)
         decided = []
-        score = [self._staleness(p, (*motion, bodies), limit, None, decided, f"score{i}") for i, p in enumerate(parts)]
+        score = [self._staleness(p, (*motion, bodies), limit, decided=decided) for p in parts]
         if rows and sum(decided) < _BODY_PAYS * self.tree.n_leaves * rows:
             self._body_wait = _BODY_RETRY - 1
         if self._moved:
@@ -409,10 +398,7 @@ class SubsurfaceSolver:
         if score is None:
             stale = [~p.dead for p in parts]
         else:
-            stale = [
-                _stale(p.dead, sc, limit, self._arena.take(f"stale{i}", p.dead.shape, bool))
-                for i, (p, sc) in enumerate(zip(parts, score, strict=True))
-            ]
+            stale = [_stale(p.dead, sc, limit) for p, sc in zip(parts, score, strict=True)]
         n_stale = sum(int(np.count_nonzero(m)) for m in stale)
         # Without a budget every stale link is recomputed, deferred ones included.
         self._deferred = 0
@@ -469,21 +455,19 @@ class SubsurfaceSolver:
             out.append((idx, pr))
         return out
 
-    def _staleness(self, links, motion, limit, idx=None, decided=None, buffer=None):
+    def _staleness(self, links, motion, limit, idx=None, decided=None):
         """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
         (``links.link_staleness``; ``motion``: ``History.motion``, its
         ``links.motion_reach`` and optionally the bodies of ``_bodies``,
         in which case the number of links their bound decided is appended
         to the list ``decided``). Exact scores only with an update budget,
-        which ranks by them (and keeps them); without one, the scores are
-        in the kept buffer named ``buffer`` if given."""
+        which ranks by them."""
         at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
         args = (self.geom, self._corners(), self._history, *motion[:2], r, e, epoch, idx, links.bounds)
         bodies = motion[2] if len(motion) > 2 else None
         exact = self.update_budget is not None
-        out = None if exact or buffer is None else self._arena.take(buffer, r.shape, np.float64)
-        score, n = lk.link_staleness(*args, self.material, limit, bodies, exact, out)
+        score, n = lk.link_staleness(*args, self.material, limit, bodies, exact)
         if decided is not None:
             decided.append(n)
         return score
@@ -761,7 +745,7 @@ class SubsurfaceSolver:
     def _evaluate(self, parts, E_node, E_leaf, per_leaf=False):
         """B per input face (or per leaf) from ``E_node`` (n, 3), the
         irradiance pulled up to every node (``pull_up``) from ``E_leaf``."""
-        sums = self._sums(E_node, E_leaf, arena=self._arena)
+        sums = self._sums(E_node, E_leaf)
         for links in parts:
             self._gather(links, sums)
         return self._finish(sums, per_leaf)
@@ -771,7 +755,7 @@ class SubsurfaceSolver:
         down to the leaves, degenerate faces given their neighbours' average."""
         acc, leaf = (sum(copies[1:], copies[0]) for copies in sums[:2])
         peak = sums[3]
-        B_leaf = peak * (push_down(self.tree, self.geom, acc, self._leaf_normal, self._kept) + leaf[:, 0])
+        B_leaf = peak * (push_down(self.tree, self.geom, acc, self._leaf_normal) + leaf[:, 0])
         self._B_leaf = B_leaf
         if per_leaf:
             return np.maximum(np.take(B_leaf, self._slot, axis=0), 0.0)
@@ -897,13 +881,11 @@ def _turnover(links, stale, same, now):
     stale |= oldest & ~keep
 
 
-def _stale(dead, score, limit, out=None):
-    """``~dead & (score > limit)``: the stale links (k,) bool (into
-    ``out`` if given), on all cores."""
-    out = np.empty(dead.shape[0], bool) if out is None else out
+def _stale(dead, score, limit):
+    """``~dead & (score > limit)``: the stale links (k,) bool, on all cores."""
     if not compiled.ENABLED:
-        np.logical_and(~dead, score > limit, out=out)
-        return out
+        return ~dead & (score > limit)
+    out = np.empty(dead.shape[0], bool)
     compiled.parallel_map(lambda lo, hi: compiled.stale_links(score, dead, limit, out, lo, hi), dead.shape[0])
     return out
 

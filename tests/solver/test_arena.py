@@ -99,36 +99,3 @@ def test_on_the_fly_solves_reuse_their_buffers_and_read_nothing_left_in_them():
     assert kept > 0 and s.stats["scratch_bytes"] == kept and s._arena._block is block
     assert np.array_equal(first, second)
     np.testing.assert_allclose(second, SubsurfaceSolver(v, f, m, mode="render").face_radiosity(E), rtol=1e-5)
-
-
-def _pose(v, t):
-    """The last 15% of ``v`` along x bends further with ``t`` (mm)."""
-    out = v.copy()
-    cut = np.quantile(v[:, 0], 0.85)
-    out[:, 1] += t * 3.0 * (np.maximum(v[:, 0] - cut, 0.0) / (v[:, 0].max() - cut)) ** 2
-    return out
-
-
-def test_incremental_updates_reuse_their_buffers_and_read_nothing_left_in_them():
-    """Poses (part of the links recomputed, into a kept buffer) and a
-    whole-mesh move, with the arrays that every update makes again kept
-    between solves: the same B to the bit as with fresh memory every time,
-    and the second pose's buffers those of the first."""
-    v, f = ball(4)
-    m = Material.preset("marble")
-    E = sun(v, f)
-    kept, fresh = SubsurfaceSolver(v, f, m, mode="incremental"), SubsurfaceSolver(v, f, m, mode="incremental")
-    fresh._arena = FRESH
-    frames = [_pose(v, 1.0), _pose(v, 1.3), _pose(v, 1.6), 1.001 * _pose(v, 1.6)]
-    buffers = []
-    for w in [v, *frames]:
-        kept.update_geometry(w)
-        fresh.update_geometry(w)
-        assert np.array_equal(kept.face_radiosity(E), fresh.face_radiosity(E))
-        buffers.append(dict(kept._arena._buffers))
-    assert 0 < kept.stats["recomputed"] and kept.stats["scratch_bytes"] > 0
-    names = {"coefficients", "score0", "stale0", "acc0", "leaf0"}
-    if compiled.ENABLED:
-        names |= {"motion", "push down", "node sums"}
-    assert names <= buffers[2].keys(), sorted(buffers[2])
-    assert all(buffers[3][name] is buffers[2][name] for name in names)
