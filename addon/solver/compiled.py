@@ -2227,7 +2227,7 @@ def _rigid(x0, x1, x2, m0, m1, m2, y0, y1, y2, n0, n1, n2):
 # fmt: off
 @_jit
 def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, near_from, now, then, corners,
-              hist_corners, body, slack, whole, z_r, z_v, sigma, limit, exact, out):
+              hist_corners, body, slack, whole, z_r, z_v, sigma, limit, exact, out, dead, stale):
 # fmt: on
     """``links.link_staleness``: ``links.staleness`` of each link, and for
     links that it finds stale, ``links.relative_staleness`` instead (near
@@ -2245,55 +2245,60 @@ def staleness(reach, motion, radius, centroid, r, e, epoch, position, first, nea
     (``rigid.rigid_bound``). Unless
     ``exact``, a link whose distance and radii alone make it stale takes
     their part of the relative test as its score (still above ``limit``).
-    Returns how many links the bodies' bound decided."""
+    The scores go into ``out``, or, if ``stale`` is not empty (and
+    ``position`` is), whether each live link is stale (``dead[first + i]``
+    false, score above ``limit``) into ``stale``. Returns how many links the
+    bodies' bound decided."""
     n, L = radius.shape[0], corners.shape[1]
+    masked = stale.shape[0] > 0
     decided = 0
     for i in range(r.shape[0]):
         a, b = r[i], e[i]
         score = reach[a] + reach[b]
+        row, m = np.int64(0), 0.0
         if score > limit:
             row = np.int64(epoch[i])
             m = motion[row, a] + motion[row, b]
             score = (3.0 / (radius[a] + radius[b] + z_r) + sigma) * m
-            if score <= limit:
-                out[i] = score
-                continue
+        if score > limit:
             at = position[i] if position.shape[0] else first + i
+            near = at >= near_from
             g = -1
             if body.shape[0]:
                 g = body[row * n + a]
                 if g < 0 or g != body[row * n + b]:
                     g = -1
-                elif whole[g, 1 if at >= near_from else 0] <= limit:
-                    out[i] = whole[g, 1 if at >= near_from else 0]
-                    decided += 1
-                    continue
-            d = math.sqrt((centroid[a, 0] - centroid[b, 0]) ** 2 + (centroid[a, 1] - centroid[b, 1]) ** 2
-                          + (centroid[a, 2] - centroid[b, 2]) ** 2)
-            score = (3.0 / max(d, radius[a] + radius[b] + z_r) + sigma) * m
-            if score > limit and g >= 0:
-                score = _rigid_bound(slack[g, 0], slack[g, 1], d, radius[a], radius[b], z_r, z_v, sigma,
-                                     at >= near_from)
-                decided += score <= limit
-            if score > limit:
-                ta, tb = row * n + a, row * n + b
-                dist1, pa1, pb1, nn1 = _rigid(now[0, a], now[1, a], now[2, a], now[3, a], now[4, a], now[5, a],
-                                              now[0, b], now[1, b], now[2, b], now[3, b], now[4, b], now[5, b])
-                dist0, pa0, pb0, nn0 = _rigid(then[0, ta], then[1, ta], then[2, ta], then[3, ta], then[4, ta],
-                                              then[5, ta], then[0, tb], then[1, tb], then[2, tb], then[3, tb],
-                                              then[4, tb], then[5, tb])  # fmt: skip
-                ra1, rb1 = np.float64(now[6, a]), np.float64(now[6, b])
-                ra0, rb0 = np.float64(then[6, ta]), np.float64(then[6, tb])
-                scale = max(dist1, ra1 + rb1 + z_r)
-                m = abs(dist1 - dist0) + abs(ra1 - ra0) + abs(rb1 - rb0)
-                if not exact and (3.0 / scale + sigma) * m > limit:
-                    out[i] = (3.0 / scale + sigma) * m
-                    continue
-                m += z_v * ((abs(pa1 - pa0) + abs(pb1 - pb0)) / scale + abs(nn1 - nn0))
-                if at >= near_from:
-                    m += _shape_change(corners, b, hist_corners, row * L + b, now, a, then, ta)
-                score = (3.0 / scale + sigma) * m
-        out[i] = score
+            if g >= 0 and whole[g, 1 if near else 0] <= limit:
+                score = whole[g, 1 if near else 0]
+                decided += 1
+            else:
+                d = math.sqrt((centroid[a, 0] - centroid[b, 0]) ** 2 + (centroid[a, 1] - centroid[b, 1]) ** 2
+                              + (centroid[a, 2] - centroid[b, 2]) ** 2)
+                score = (3.0 / max(d, radius[a] + radius[b] + z_r) + sigma) * m
+                if score > limit and g >= 0:
+                    score = _rigid_bound(slack[g, 0], slack[g, 1], d, radius[a], radius[b], z_r, z_v, sigma, near)
+                    decided += score <= limit
+                if score > limit:
+                    ta, tb = row * n + a, row * n + b
+                    dist1, pa1, pb1, nn1 = _rigid(now[0, a], now[1, a], now[2, a], now[3, a], now[4, a], now[5, a],
+                                                  now[0, b], now[1, b], now[2, b], now[3, b], now[4, b], now[5, b])
+                    dist0, pa0, pb0, nn0 = _rigid(then[0, ta], then[1, ta], then[2, ta], then[3, ta], then[4, ta],
+                                                  then[5, ta], then[0, tb], then[1, tb], then[2, tb], then[3, tb],
+                                                  then[4, tb], then[5, tb])  # fmt: skip
+                    ra1, rb1 = np.float64(now[6, a]), np.float64(now[6, b])
+                    ra0, rb0 = np.float64(then[6, ta]), np.float64(then[6, tb])
+                    scale = max(dist1, ra1 + rb1 + z_r)
+                    m = abs(dist1 - dist0) + abs(ra1 - ra0) + abs(rb1 - rb0)
+                    score = (3.0 / scale + sigma) * m
+                    if exact or score <= limit:
+                        m += z_v * ((abs(pa1 - pa0) + abs(pb1 - pb0)) / scale + abs(nn1 - nn0))
+                        if near:
+                            m += _shape_change(corners, b, hist_corners, row * L + b, now, a, then, ta)
+                        score = (3.0 / scale + sigma) * m
+        if masked:
+            stale[i] = score > limit and not dead[first + i]
+        else:
+            out[i] = score
     return decided
 
 
@@ -2689,7 +2694,7 @@ def _pair_frame(src, i, j, pick):
 
 # fmt: off
 @_jit
-def turn_gradients(r, e, dead, moved, now, then, min_sine, body, rotation, score, limit, coef, bad, first, last):
+def turn_gradients(r, e, dead, moved, now, then, min_sine, body, rotation, stale, coef, bad, first, last):
 # fmt: on
     """``links.turn_gradients`` for cluster-receiver links [first, last):
     the position and normal gradients in ``coef`` (7, 3, k) of live links
@@ -2697,15 +2702,15 @@ def turn_gradients(r, e, dead, moved, now, then, min_sine, body, rotation, score
     frame (``_pair_frame``) in ``then`` (7, n) to that in ``now`` (7, n),
     or, for links within one rigid body of ``body`` (n,) (empty: none), by
     the body's ``rotation`` (G, 3, 3); ``bad[i]`` where the frame is not
-    defined well enough (sine below ``min_sine``) to turn them. Links whose
-    ``score`` exceeds ``limit`` (empty: none) are left. Frames and rotation
-    in scalars, not small arrays (which stay in memory)."""
+    defined well enough (sine below ``min_sine``) to turn them. Links
+    ``stale`` (empty: none) are left. Frames and rotation in scalars, not
+    small arrays (which stay in memory)."""
     F = np.float64
-    scored = score.shape[0] > 0
+    scored = stale.shape[0] > 0
     for i in range(first, last):
         bad[i] = False
         a, b = r[i], e[i]
-        if dead[i] or not (moved[a] or moved[b]) or (scored and score[i] > limit):
+        if dead[i] or not (moved[a] or moved[b]) or (scored and stale[i]):
             continue
         g = body[a] if body.shape[0] else -1
         if g >= 0 and g == body[b]:

@@ -1077,7 +1077,21 @@ def motion_reach(motion, material):
 
 
 def link_staleness(
-    geom, corners, history, motion, reach, r, e, epoch, position, bounds, material, limit, bodies=None, exact=True
+    geom,
+    corners,
+    history,
+    motion,
+    reach,
+    r,
+    e,
+    epoch,
+    position,
+    bounds,
+    material,
+    limit,
+    bodies=None,
+    exact=True,
+    dead=None,
 ):
     """Staleness (k,) of links (r, e, epoch (k,) each) of a ``Links`` with
     run ``bounds``, at ``position`` (k,) in it (None: all of it, in order):
@@ -1092,7 +1106,10 @@ def link_staleness(
     that the relative test's change of distance and radii alone makes stale
     scores that part of it: the stale links are the same, their scores lower
     (what a budget ranks by wants them ``exact``). Returns the scores and how
-    many of them are a body's bound."""
+    many of them are a body's bound; with ``dead`` (k,) bool (all the links,
+    ``position`` None), the stale links (k,) bool (live, score above
+    ``limit``) instead of the scores: without an update budget nothing
+    else reads them (a byte a link, not eight)."""
     body, slack = (np.zeros(0, np.int32), np.zeros((0, 2))) if bodies is None else bodies[:2]
     whole = rigid.body_bound(slack, geom.radius.max(initial=0.0), material)
     if compiled.ENABLED:
@@ -1100,17 +1117,22 @@ def link_staleness(
         now = components(geom, np.float32)
         then, hist_corners = history.data.reshape(7, -1), history.corners.reshape(9, -1)
         given = np.zeros(0, np.int64) if position is None else position
-        score, decided = np.empty(r.shape[0]), []
+        k, decided, masked = r.shape[0], [], dead is not None
+        if masked:
+            score, stale = np.empty(0), np.empty(k, bool)
+        else:
+            score, stale, dead = np.empty(k), np.zeros(0, bool), np.zeros(0, bool)
 
         def part(lo, hi):
             decided.append(compiled.staleness(
                 reach, motion, geom.radius, geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
                 given[lo:hi] if given.size else given, lo, int(bounds[4]), now, then, corners,
-                hist_corners, body, slack, whole, z_r, z_v, sigma, float(limit), exact, score[lo:hi],
+                hist_corners, body, slack, whole, z_r, z_v, sigma, float(limit), exact,
+                score[lo:hi] if score.size else score, dead, stale[lo:hi] if stale.size else stale,
             ))  # fmt: skip
 
-        compiled.parallel_map(part, r.shape[0], compiled.piece_size(r.shape[0], 1 << 16))
-        return score, sum(decided)
+        compiled.parallel_map(part, k, compiled.piece_size(k, 1 << 16))
+        return (stale if masked else score), sum(decided)
     score, close = _staleness(geom, motion, reach, r, e, epoch, material, limit)
     decided = 0
     if close.size and whole.size:
@@ -1143,7 +1165,7 @@ def link_staleness(
     if k.size:
         args = (corners, history, r[k], e[k], epoch[k], material, at >= bounds[4])
         score[k] = relative_staleness(geom, *args, None if exact else limit)
-    return score, decided
+    return (score if dead is None else ~dead & (score > limit)), decided
 
 
 def staleness(geom, motion, reach, r, e, epoch, material, limit):
@@ -1239,9 +1261,8 @@ def turn_gradients(links, now, then, moved, body=None, rotation=None, stale=None
     (``relative_staleness``). Links within one rigid body of ``body`` (n,)
     int32 (``History.bodies``, since ``then``; None: none) turn by the
     body's ``rotation`` (G, 3, 3) instead, what their frames would give.
-    ``stale``: None, or the links' staleness (k,) and the limit above which
-    a link is stale, to leave those links unturned (their coefficients are
-    to be recomputed).
+    ``stale``: None, or which links (k,) bool are stale, to leave them
+    unturned (their coefficients are to be recomputed).
 
     Returns (kc,) bool: the links whose frame is too ill-defined to turn
     them (``MIN_FRAME_SINE``); they are to be recomputed.
@@ -1253,18 +1274,18 @@ def turn_gradients(links, now, then, moved, body=None, rotation=None, stale=None
     r, e, dead, coef = links.recv[:kc], links.emit[:kc], links.dead[:kc], links.cluster_coef
     if body is None:
         body, rotation = np.zeros(0, dtype=np.int32), np.zeros((0, 3, 3))
-    score, limit = (np.zeros(0), 0.0) if stale is None else (stale[0][:kc], float(stale[1]))
+    left = np.zeros(0, bool) if stale is None else stale[:kc]
     if compiled.ENABLED:
 
         def part(lo, hi):
             compiled.turn_gradients(
-                r, e, dead, moved, now, then, MIN_FRAME_SINE, body, rotation, score, limit, coef, bad, lo, hi
+                r, e, dead, moved, now, then, MIN_FRAME_SINE, body, rotation, left, coef, bad, lo, hi
             )
 
         compiled.parallel_map(part, kc, compiled.piece_size(kc))
         return bad
     live = ~dead & (moved[r] | moved[e])
-    k = np.flatnonzero(live if stale is None else live & ~(score > limit))
+    k = np.flatnonzero(live if stale is None else live & ~left)
     if body.size:
         g = body[r[k]]
         one = (g >= 0) & (g == body[e[k]])

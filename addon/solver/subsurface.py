@@ -339,7 +339,7 @@ class SubsurfaceSolver:
         self._scores = None
         if not self._moved and scores is not None and all(scores.get(id(p), (None,))[0] is p for p in parts):
             # Nothing moved since the last solve, which kept its scores.
-            return self._relink_scored(parts, [scores[id(p)][1] for p in parts], E_node)
+            return self._relink_scored(parts, None, E_node, [scores[id(p)][1] for p in parts])
         rows = history.motion(self.geom, self.material)
         motion = (rows, lk.motion_reach(rows, self.material))
         if self.update_budget is None:
@@ -368,7 +368,9 @@ class SubsurfaceSolver:
                 return self._relink_scored(parts, None, E_node)
         bodies, rows = self._bodies(parts) if self._moved else (None, 0)
         decided = []
-        score = [self._staleness(p, (*motion, bodies), limit, decided=decided) for p in parts]
+        # Without a budget, which links are stale is all that is needed.
+        mask = self.update_budget is None
+        found = [self._staleness(p, (*motion, bodies), limit, decided=decided, mask=mask) for p in parts]
         if rows and sum(decided) < _BODY_PAYS * self.tree.n_leaves * rows:
             self._body_wait = _BODY_RETRY - 1
         if self._moved:
@@ -382,22 +384,27 @@ class SubsurfaceSolver:
             body, _, rotation = bodies
             n = self.tree.n_nodes
             last = body[(history.rows - 1) * n : history.rows * n]
-            for p, sc in zip(parts, score, strict=True):
-                left = (sc, limit) if self.update_budget is None else None
-                bad = np.flatnonzero(lk.turn_gradients(p, now, then, moved, last, rotation, left))
-                sc[bad] = np.maximum(sc[bad], 2.0 * limit)
-        return self._relink_scored(parts, score, E_node)
+            for p, x in zip(parts, found, strict=True):
+                bad = np.flatnonzero(lk.turn_gradients(p, now, then, moved, last, rotation, x if mask else None))
+                if mask:
+                    x[bad] = True
+                else:
+                    x[bad] = np.maximum(x[bad], 2.0 * limit)
+        stale, score = (found, None) if mask else (None, found)
+        return self._relink_scored(parts, stale, E_node, score)
 
-    def _relink_scored(self, parts, score, E_node):
-        """``_relink`` once each link of ``parts`` has its staleness
-        ``score`` (k,), or with ``score`` None (no budget) every live link
-        stale; keeps the scores when links are left deferred, for the solves
+    def _relink_scored(self, parts, stale, E_node, score=None):
+        """``_relink`` once it is known which links of ``parts`` are
+        ``stale`` (k,) bool (live links only), or, with an update budget,
+        their staleness ``score`` (k,); with neither, every live link is
+        stale. Keeps the scores when links are left deferred, for the solves
         that settle them (no motion in between: same scores)."""
         history = self._history
         limit = self._stale_limit
-        if score is None:
+        everything = stale is None and score is None
+        if everything:
             stale = [~p.dead for p in parts]
-        else:
+        elif stale is None:
             stale = [_stale(p.dead, sc, limit) for p, sc in zip(parts, score, strict=True)]
         n_stale = sum(int(np.count_nonzero(m)) for m in stale)
         # Without a budget every stale link is recomputed, deferred ones included.
@@ -417,7 +424,7 @@ class SubsurfaceSolver:
             # budget; and the oldest row goes.
             for p, m in zip(parts, stale, strict=True):
                 _turnover(p, m, same, now)
-        kept = self._relink_stale(parts, stale, now, proof=score is None)
+        kept = self._relink_stale(parts, stale, now, proof=everything)
         history.compact(kept)
         if self._deferred:
             for sc, m in zip(score, stale, strict=True):
@@ -455,19 +462,21 @@ class SubsurfaceSolver:
             out.append((idx, pr))
         return out
 
-    def _staleness(self, links, motion, limit, idx=None, decided=None):
+    def _staleness(self, links, motion, limit, idx=None, decided=None, mask=False):
         """Staleness (k,) of ``links``, or of the links ``idx`` (k,)
         (``links.link_staleness``; ``motion``: ``History.motion``, its
         ``links.motion_reach`` and optionally the bodies of ``_bodies``,
         in which case the number of links their bound decided is appended
-        to the list ``decided``). Exact scores only with an update budget,
+        to the list ``decided``); with ``mask`` (all links), the stale live
+        links (k,) bool instead. Exact scores only with an update budget,
         which ranks by them."""
         at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
         args = (self.geom, self._corners(), self._history, *motion[:2], r, e, epoch, idx, links.bounds)
         bodies = motion[2] if len(motion) > 2 else None
         exact = self.update_budget is not None
-        score, n = lk.link_staleness(*args, self.material, limit, bodies, exact)
+        dead = links.dead if mask else None
+        score, n = lk.link_staleness(*args, self.material, limit, bodies, exact, dead)
         if decided is not None:
             decided.append(n)
         return score

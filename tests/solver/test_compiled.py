@@ -601,6 +601,22 @@ def test_staleness_without_a_budget_keeps_the_stale_set(monkeypatch):
     np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
 
 
+def test_stale_mask_matches_the_scores(monkeypatch):
+    """Without a budget the staleness pass can give the stale live links
+    instead of their scores: exactly the live links whose score is above
+    the limit, in the kernel and in the numpy code, dead links never."""
+    s, links, motion = _bent_ball()
+    limit = 0.01
+    links.dead[::5] = True
+    score = both(monkeypatch, lambda: s._staleness(links, motion, limit))
+    mask = both(monkeypatch, lambda: s._staleness(links, motion, limit, mask=True))
+    for x, m in zip(score, mask, strict=True):
+        assert m.dtype == bool and m.shape == x.shape
+        assert np.array_equal(m, ~links.dead & (x > limit))
+        assert 0 < np.count_nonzero(m) < np.count_nonzero(x > limit)
+    assert np.array_equal(mask[0], mask[1])
+
+
 @pytest.mark.parametrize("mode", ["render", "incremental", "on-the-fly"])
 def test_solver_matches(monkeypatch, mode):
     """The whole solve, first and after a deformation: the same links, and
@@ -795,7 +811,7 @@ def test_turned_gradients_match(monkeypatch):
     assert not np.allclose(coef_a, links.cluster_coef)
     np.testing.assert_allclose(coef_a, coef_b, rtol=1e-5, atol=1e-6 * np.abs(coef_b).max())
 
-    # Given their staleness, the stale links are left as they were and the
+    # Given which are stale, those links are left as they were and the
     # others turn as before.
     kc = int(links.bounds[2])
     score = np.zeros(links.recv.shape[0])
@@ -803,7 +819,7 @@ def test_turned_gradients_match(monkeypatch):
 
     def turned_fresh():
         copy = dataclasses.replace(links, cluster_coef=links.cluster_coef.copy())
-        return copy.cluster_coef, lk.turn_gradients(copy, lk.components(s.geom), then, moved, stale=(score, 0.5))
+        return copy.cluster_coef, lk.turn_gradients(copy, lk.components(s.geom), then, moved, stale=score > 0.5)
 
     stale = score[:kc] > 0.5
     before = links.cluster_coef[:, :, :kc]
