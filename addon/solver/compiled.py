@@ -84,19 +84,33 @@ def piece_size(n, chunk=CHUNK):
     return -(-n // pieces)
 
 
+def _tapered(n, chunk, threads):
+    """Pieces (start, stop) of [0, n): of ``chunk`` items, but the last
+    ``threads`` of them in quarters, so that the threads run out of work
+    within about an eighth of a piece of each other, not half of one."""
+    bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
+    if len(bounds) < threads or chunk < 64:
+        return bounds
+    cut = bounds[-threads][0]
+    small = -(-chunk // 4)
+    return bounds[:-threads] + [(i, min(i + small, n)) for i in range(cut, n, small)]
+
+
 def parallel_map(func, n, chunk=None):
     """``func(start, stop)`` over [0, n) in pieces of ``chunk`` items (by
-    default ``piece_size(n)``), on all cores (numpy's ufuncs and these
-    kernels release the GIL).
+    default ``piece_size(n)``, the last few smaller: ``_tapered``), on all
+    cores (numpy's ufuncs and these kernels release the GIL).
 
     The calling thread takes pieces too, and waits only for pieces that a
     pool thread has begun: a pool thread took 0.6-3 ms to start here, longer
     than many a whole call (half of 63K face frames: 0.35 ms), so pieces
     handed to the pool alone ran one after the other. (So ``func`` may call
     ``parallel_map`` too: no caller waits for a thread that is busy.)"""
-    chunk = piece_size(n) if chunk is None else chunk
-    bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
     threads = THREADS
+    if chunk is None:
+        bounds = _tapered(n, piece_size(n), threads)
+    else:
+        bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
     if len(bounds) <= 1 or threads <= 1:
         for b in bounds:
             func(*b)

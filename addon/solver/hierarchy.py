@@ -308,5 +308,5 @@ def _compiled_geometry(tree, tri):
     geom = NodeGeometry(*(np.empty(shape) for shape in (n, (n, 3), (n, 3), n, n, (n, 6), n)))
     out = (geom.area, geom.centroid, geom.normal, geom.flatness, geom.radius, geom.second_moment, geom.normal_spread)
     args = (sums, leaf, tree.leaf_lo, tree.leaf_hi)
-    compiled.parallel_map(lambda lo, hi: compiled.node_geometry(*args, lo, hi, *out), n, 1 << 13)
+    compiled.parallel_map(lambda lo, hi: compiled.node_geometry(*args, lo, hi, *out), n, 1 << 11)
     return geom

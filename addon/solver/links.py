@@ -425,7 +425,7 @@ def retest(links, head, moves, material, slack):
         def part(lo, hi):
             found[lo] = compiled.retest(*args, sigma, slack, _RETEST_MARGIN, lo, hi, out)
 
-        compiled.parallel_map(part, n_far, compiled.piece_size(n_far, 1 << 20))
+        compiled.parallel_map(part, n_far)
         return np.concatenate([out[lo : lo + n] for lo, n in sorted(found.items())] or [out[:0]])
     idx = np.flatnonzero(head)
     point = ~(((links.bounds[1] <= idx) & (idx < links.bounds[2])) | (links.bounds[3] <= idx))

@@ -834,7 +834,8 @@ def test_turned_gradients_match(monkeypatch):
 def test_parallel_pieces_are_equal_and_a_multiple_of_the_threads(monkeypatch, threads):
     """Every thread gets the same share (fixed 32K pieces split 40K items as
     32K and 8K), no piece is over the chunk, small calls stay whole, and
-    ``parallel_map`` covers [0, n) once with those pieces."""
+    ``parallel_map`` covers [0, n) once with those pieces, the last
+    ``threads`` of them in quarters (so that the threads finish together)."""
     monkeypatch.setattr(compiled, "THREADS", threads)
     for n in (2_000, 5_000, 40_000, 70_000, 1_000_003):
         size = compiled.piece_size(n)
@@ -847,8 +848,12 @@ def test_parallel_pieces_are_equal_and_a_multiple_of_the_threads(monkeypatch, th
         calls = []
         compiled.parallel_map(lambda lo, hi, calls=calls: calls.append((lo, hi)), n)
         calls.sort()
-        assert len(calls) == pieces and calls[0][0] == 0 and calls[-1][1] == n
+        assert calls[0][0] == 0 and calls[-1][1] == n
         assert all(a[1] == b[0] for a, b in itertools.pairwise(calls))
+        whole, quarter = pieces - threads, -(-size // 4)
+        assert [hi - lo for lo, hi in calls[:whole]] == [size] * whole
+        tail = [hi - lo for lo, hi in calls[whole:]]
+        assert len(tail) == -(-(n - whole * size) // quarter) and max(tail) == quarter
 
 
 def test_parallel_map_does_not_wait_for_busy_pool_threads():
