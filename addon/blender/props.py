@@ -177,10 +177,10 @@ class WaxworkObjectSettings(bpy.types.PropertyGroup):
         name="Viewport Budget",
         description=(
             "Incremental mode, while you edit in the viewport: most links a solve recomputes (0: no limit). "
-            "The shading keeps up sooner and settles over the solves that follow; renders, playback and "
-            "scripts always solve in full"
+            "With a limit each solve recomputes less, a little less exactly, and the shading settles over "
+            "the solves that follow; renders, playback and scripts always solve in full"
         ),
-        default=200_000,
+        default=0,
         min=0,
         soft_max=5_000_000,
         step=10_000,
