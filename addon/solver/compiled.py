@@ -84,12 +84,17 @@ def piece_size(n, chunk=CHUNK):
     return -(-n // pieces)
 
 
+# Pieces below this many items are not cut smaller (a piece costs a call).
+_TAPER_MIN = 1 << 12
+
+
 def _tapered(n, chunk, threads):
     """Pieces (start, stop) of [0, n): of ``chunk`` items, but the last
-    ``threads`` of them in quarters, so that the threads run out of work
-    within about an eighth of a piece of each other, not half of one."""
+    ``threads`` of them in quarters (if at least ``_TAPER_MIN``), so that
+    the threads run out of work within about an eighth of a piece of each
+    other, not half of one."""
     bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
-    if len(bounds) < threads or chunk < 64:
+    if len(bounds) < threads or chunk < _TAPER_MIN:
         return bounds
     cut = bounds[-threads][0]
     small = -(-chunk // 4)

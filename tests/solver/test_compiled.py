@@ -835,7 +835,8 @@ def test_parallel_pieces_are_equal_and_a_multiple_of_the_threads(monkeypatch, th
     """Every thread gets the same share (fixed 32K pieces split 40K items as
     32K and 8K), no piece is over the chunk, small calls stay whole, and
     ``parallel_map`` covers [0, n) once with those pieces, the last
-    ``threads`` of them in quarters (so that the threads finish together)."""
+    ``threads`` of them in quarters unless small (so that the threads
+    finish together)."""
     monkeypatch.setattr(compiled, "THREADS", threads)
     for n in (2_000, 5_000, 40_000, 70_000, 1_000_003):
         size = compiled.piece_size(n)
@@ -850,6 +851,9 @@ def test_parallel_pieces_are_equal_and_a_multiple_of_the_threads(monkeypatch, th
         calls.sort()
         assert calls[0][0] == 0 and calls[-1][1] == n
         assert all(a[1] == b[0] for a, b in itertools.pairwise(calls))
+        if size < compiled._TAPER_MIN:
+            assert [hi - lo for lo, hi in calls] == [size] * (pieces - 1) + [n - (pieces - 1) * size]
+            continue
         whole, quarter = pieces - threads, -(-size // 4)
         assert [hi - lo for lo, hi in calls[:whole]] == [size] * whole
         tail = [hi - lo for lo, hi in calls[whole:]]
