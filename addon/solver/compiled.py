@@ -88,12 +88,11 @@ def piece_size(n, chunk=CHUNK):
 _TAPER_MIN = 1 << 12
 
 
-def _tapered(n, chunk, threads):
-    """Pieces (start, stop) of [0, n): of ``chunk`` items, but the last
-    ``threads`` of them in quarters (if at least ``_TAPER_MIN``), so that
-    the threads run out of work within about an eighth of a piece of each
-    other, not half of one."""
-    bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
+def _tapered(bounds, n, chunk, threads):
+    """``bounds``, pieces (start, stop) of [0, n) of ``chunk`` items, with
+    the last ``threads`` of them in quarters (if at least ``_TAPER_MIN``),
+    so that the threads run out of work within about an eighth of a piece
+    of each other, not half of one."""
     if len(bounds) < threads or chunk < _TAPER_MIN:
         return bounds
     cut = bounds[-threads][0]
@@ -112,10 +111,11 @@ def parallel_map(func, n, chunk=None):
     handed to the pool alone ran one after the other. (So ``func`` may call
     ``parallel_map`` too: no caller waits for a thread that is busy.)"""
     threads = THREADS
-    if chunk is None:
-        bounds = _tapered(n, piece_size(n), threads)
-    else:
-        bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
+    taper = chunk is None
+    chunk = piece_size(n) if taper else chunk
+    bounds = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
+    if taper:
+        bounds = _tapered(bounds, n, chunk, threads)
     if len(bounds) <= 1 or threads <= 1:
         for b in bounds:
             func(*b)

@@ -1128,7 +1128,7 @@ def link_staleness(
                 reach, motion, geom.radius, geom.centroid, r[lo:hi], e[lo:hi], epoch[lo:hi],
                 given[lo:hi] if given.size else given, lo, int(bounds[4]), now, then, corners,
                 hist_corners, body, slack, whole, z_r, z_v, sigma, float(limit), exact,
-                score[lo:hi] if score.size else score, dead, stale[lo:hi] if stale.size else stale,
+                score[lo:hi], dead, stale[lo:hi],
             ))  # fmt: skip
 
         compiled.parallel_map(part, k, compiled.piece_size(k, 1 << 16))
