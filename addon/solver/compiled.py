@@ -379,11 +379,15 @@ def _moment_terms(m0, m1, m2, m3, m4, m5, d0, d1, d2, a0, a1, a2):
 
 # fmt: off
 @_jit
-def far_coefficients(t64, t32, triangles, order, r, e, cubature, gradients, offset, z, sigma, scale, clearance,
-                     dead, out):
+def far_coefficients(t64, t32, triangles, order, r, e, index, shift, cubature, gradients, offset, z, sigma, scale,
+                     clearance, dead, out):
 # fmt: on
     """``links.far_coefficients`` (``links._sampled``) into ``out`` (7, 3, k),
-    or (1, 3, k) without ``gradients``: per link, the emitter's centroid with
+    or (1, 3, k) without ``gradients``; unless ``index`` (j,) is empty, for
+    the links ``r[index]``, ``e[index]`` into the columns ``index - shift``
+    of ``out``, the others left as they are (a pose's stale links, without
+    copies of their ends and coefficients: 6 ms of a Suzanne pose's 134
+    were those copies). Per link, the emitter's centroid with
     its second moment, or its triangle's 7-point rule (``cubature``), at the
     receiver's six poles, with the receiver's second moment when
     ``gradients``; zero for links ``dead`` (k,) bool, unless it is empty.
@@ -416,17 +420,29 @@ def far_coefficients(t64, t32, triangles, order, r, e, cubature, gradients, offs
     two = bits.view(np.float32)
     val, u = np.empty((6, _SAMPLES), np.float32), np.empty((6, _SAMPLES), np.float32)
     clear2 = ((clearance * z) ** 2).astype(np.float32)
-    k = r.shape[0]
+    indexed = index.shape[0] > 0
+    k = index.shape[0] if indexed else r.shape[0]
     live = np.ones(per_block, np.bool_)
+    # Each link's place in ``r``, ``e`` and its column in ``out``.
+    src, col = np.empty(per_block, np.int64), np.empty(per_block, np.int64)
+    res = np.empty((7, per_block), out.dtype)
     for lo in range(0, k, per_block):
         n_links = min(per_block, k - lo)
         m = n_links * nq
         if dead.shape[0]:
             for i in range(n_links):
                 live[i] = not dead[lo + i]
+        if indexed:
+            for i in range(n_links):
+                src[i] = index[lo + i]
+        else:
+            for i in range(n_links):
+                src[i] = lo + i
+        for i in range(n_links):
+            col[i] = src[i] - shift
         if cubature:
             for i in range(n_links):
-                a, b = r[lo + i], e[lo + i]
+                a, b = r[src[i]], e[src[i]]
                 t = order[b]
                 a0, a1, a2 = t32[a, 6], t32[a, 7], t32[a, 8]
                 Nn_i = a0 * t32[b, 6] + a1 * t32[b, 7] + a2 * t32[b, 8]
@@ -450,7 +466,7 @@ def far_coefficients(t64, t32, triangles, order, r, e, cubature, gradients, offs
         else:
             # Each link's rows into the block, then its arithmetic over it.
             for j in range(n_links):
-                a, b = r[lo + j], e[lo + j]
+                a, b = r[src[j]], e[src[j]]
                 D0[j], D1[j], D2[j] = t64[b, 0] - t64[a, 0], t64[b, 1] - t64[a, 1], t64[b, 2] - t64[a, 2]
                 N0[j], N1[j], N2[j] = t32[a, 6], t32[a, 7], t32[a, 8]
                 n0[j], n1[j], n2[j] = t32[b, 6], t32[b, 7], t32[b, 8]
@@ -514,21 +530,28 @@ def far_coefficients(t64, t32, triangles, order, r, e, cubature, gradients, offs
                 # product converts there and back (7-24% of a cluster
                 # receiver's link on one thread).
                 f, g1, g2 = _F(sc), _F(c1), _F(c2)
-                row = out[0, ch]
+                # Into ``out`` in order, or into ``res`` for its columns.
+                to = res[:, :n_links] if indexed else out[:, ch, lo : lo + n_links]
+                row = to[0]
                 for i in range(n_links):
-                    row[lo + i] = f * (v1[i] + v2[i]) if live[i] else _ZERO
+                    row[i] = f * (v1[i] + v2[i]) if live[i] else _ZERO
                 if gradients:
                     # One sample a link: its sums below are single terms.
-                    px, py, pz, qx, qy, qz = out[1, ch], out[2, ch], out[3, ch], out[4, ch], out[5, ch], out[6, ch]
+                    px, py, pz, qx, qy, qz = to[1], to[2], to[3], to[4], to[5], to[6]
                     for i in range(n_links):
                         t0, t1, t2 = u1[i] + u2[i], g1 * u1[i] + g2 * u2[i], g1 * g1 * u1[i] + g2 * g2 * u2[i]
                         on = live[i]
-                        px[lo + i] = f * (N0[i] * t1 - D0[i] * t0) if on else _ZERO
-                        py[lo + i] = f * (N1[i] * t1 - D1[i] * t0) if on else _ZERO
-                        pz[lo + i] = f * (N2[i] * t1 - D2[i] * t0) if on else _ZERO
-                        qx[lo + i] = f * (N0[i] * t2 - D0[i] * t1) if on else _ZERO
-                        qy[lo + i] = f * (N1[i] * t2 - D1[i] * t1) if on else _ZERO
-                        qz[lo + i] = f * (N2[i] * t2 - D2[i] * t1) if on else _ZERO
+                        px[i] = f * (N0[i] * t1 - D0[i] * t0) if on else _ZERO
+                        py[i] = f * (N1[i] * t1 - D1[i] * t0) if on else _ZERO
+                        pz[i] = f * (N2[i] * t1 - D2[i] * t0) if on else _ZERO
+                        qx[i] = f * (N0[i] * t2 - D0[i] * t1) if on else _ZERO
+                        qy[i] = f * (N1[i] * t2 - D1[i] * t1) if on else _ZERO
+                        qz[i] = f * (N2[i] * t2 - D2[i] * t1) if on else _ZERO
+                if indexed:
+                    for a in range(out.shape[0]):
+                        dest, row = out[a, ch], res[a]
+                        for i in range(n_links):
+                            dest[col[i]] = row[i]
                 continue
             for i in range(n_links):
                 value, U1, U2, DU0, DU1, DU2, DV0, DV1, DV2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
@@ -540,20 +563,21 @@ def far_coefficients(t64, t32, triangles, order, r, e, cubature, gradients, offs
                         U2 += w2
                         DU0, DU1, DU2 = DU0 + D0[j] * w0, DU1 + D1[j] * w0, DU2 + D2[j] * w0
                         DV0, DV1, DV2 = DV0 + D0[j] * w1, DV1 + D1[j] * w1, DV2 + D2[j] * w1
+                c_i = col[i]
                 if not live[i]:
                     for a in range(out.shape[0]):
-                        out[a, ch, lo + i] = 0.0
+                        out[a, ch, c_i] = 0.0
                     continue
-                out[0, ch, lo + i] = sc * value
+                out[0, ch, c_i] = sc * value
                 if gradients:
                     j = i * nq
                     # d/dx = -sum A f' (D - c N)/s ; d/dN = -sum c A f' (D - c N)/s
-                    out[1, ch, lo + i] = sc * (N0[j] * U1 - DU0)
-                    out[2, ch, lo + i] = sc * (N1[j] * U1 - DU1)
-                    out[3, ch, lo + i] = sc * (N2[j] * U1 - DU2)
-                    out[4, ch, lo + i] = sc * (N0[j] * U2 - DV0)
-                    out[5, ch, lo + i] = sc * (N1[j] * U2 - DV1)
-                    out[6, ch, lo + i] = sc * (N2[j] * U2 - DV2)
+                    out[1, ch, c_i] = sc * (N0[j] * U1 - DU0)
+                    out[2, ch, c_i] = sc * (N1[j] * U1 - DU1)
+                    out[3, ch, c_i] = sc * (N2[j] * U1 - DU2)
+                    out[4, ch, c_i] = sc * (N0[j] * U2 - DV0)
+                    out[5, ch, c_i] = sc * (N1[j] * U2 - DV1)
+                    out[6, ch, c_i] = sc * (N2[j] * U2 - DV2)
 
 
 @_jit

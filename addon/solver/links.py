@@ -670,11 +670,16 @@ def _link_badness(geom, is_leaf, r, e, material, oracle):
     return bad_e, bad_r, cubature, bound.astype(np.float32), least.astype(np.float32)
 
 
-def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=True, out=None, dead=None):
+def far_coefficients(
+    tree, geom, triangles, r, e, cubature, material, gradients=True, out=None, dead=None, index=None, shift=0
+):
     """Coefficients (7, 3, k) of far links (``Links.cluster_coef``), or
     (1, 3, k) without ``gradients`` (leaf receivers, evaluated at their own
     centroid); written into ``out`` if given; zero for links ``dead`` (k,)
-    bool if given (``Links.kill``'s, without a pass of its own).
+    bool if given (``Links.kill``'s, without a pass of its own). With
+    ``index`` (j,), only the links ``r[index]``, ``e[index]``, into the
+    columns ``index - shift`` of ``out`` (which must be given; ``dead`` is
+    not).
 
     An emitter is its centroid with a second-order correction from its second
     moment M, or, if ``cubature`` (bool, for all k links), its triangle's
@@ -689,18 +694,27 @@ def far_coefficients(tree, geom, triangles, r, e, cubature, material, gradients=
 
     summed over the poles and points, times ``alpha'/(4 pi)``.
     """
-    k = r.shape[0]
+    if index is not None and not compiled.ENABLED:
+        out[:, :, index - shift] = far_coefficients(tree, geom, triangles, r[index], e[index], cubature, material,
+                                                    gradients)  # fmt: skip
+        return out
+    k = r.shape[0] if index is None else index.shape[0]
     if out is None:
         out = np.empty((7 if gradients else 1, 3, k))
     if compiled.ENABLED:
         offset, z, sigma = pole_offsets(material)
         dead = np.zeros(0, bool) if dead is None else dead
         table = geom.far_table()
+        in_order = np.zeros(0, np.int64)
 
         def part(lo, hi):
+            if index is None:
+                links, cols = (r[lo:hi], e[lo:hi], in_order, 0), out[:, :, lo:hi]
+            else:
+                links, cols = (r, e, index[lo:hi], int(shift)), out
             compiled.far_coefficients(
-                *table, triangles, tree.order, r[lo:hi], e[lo:hi], bool(cubature), bool(gradients), offset, z,
-                sigma, material.alpha_prime / (4.0 * np.pi), POLE_CLEARANCE, dead[lo:hi], out[:, :, lo:hi],
+                *table, triangles, tree.order, *links, bool(cubature), bool(gradients), offset, z, sigma,
+                material.alpha_prime / (4.0 * np.pi), POLE_CLEARANCE, dead[lo:hi], cols,
             )  # fmt: skip
 
         compiled.parallel_map(part, k)

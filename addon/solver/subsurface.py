@@ -237,36 +237,39 @@ class SubsurfaceSolver:
             # A run whose live links are all redone (``redo`` holds live
             # links only) is computed whole, in place, its dead links zeroed
             # again (by the far kernels, or after); the others' through
-            # their indices.
+            # their indices (the far kernels' in place).
             n_dead = np.count_nonzero(links.dead[lo:hi])
             whole = redo is None or cuts[run + 1] - cuts[run] == hi - lo - n_dead
             idx = slice(lo, hi) if whole else redo[cuts[run] : cuts[run + 1]]
-            r, e = _ends(links, idx)
-            if r.size == 0:
+            if (hi - lo if whole else idx.size) == 0:
                 continue
             t = time.perf_counter()
             if run < 2:
-                store, at = links.cluster_coef, idx
+                store, at, shift = links.cluster_coef, idx, 0
             else:
-                store = links.leaf_coef[None]
+                store, shift = links.leaf_coef[None], kc
                 at = slice(lo - kc, hi - kc) if whole else idx - kc
-            # Whole runs are written in place; subsets through a copy of the
-            # store's type (so the kernels see the types warm_up compiled).
-            out = store[:, :, at] if whole else np.empty((store.shape[0], 3, r.size), dtype=store.dtype)
             if run == 4:
-                spacing = self._spacing()
-                tol = self.oracle.form_factor_tolerance
+                # Subsets through a copy of the store's type (so the kernel
+                # sees the types warm_up compiled).
+                r, e = _ends(links, idx)
+                out = store[:, :, at] if whole else np.empty((1, 3, r.size), dtype=store.dtype)
+                tol, spacing = self.oracle.form_factor_tolerance, self._spacing()
                 args = (self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, out[0], spacing)
-                out = lk.near_coefficients(*args)[None]
+                lk.near_coefficients(*args)
+                if not whole:
+                    compiled.scatter(store, at, out)
+                elif n_dead:
+                    links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
             else:
-                # A whole run's dead links come out zero, as ``Links.kill`` leaves them.
-                dead = links.dead[lo:hi] if whole and n_dead else None
-                args = (self.tree, self.geom, self._triangles_mm, r, e, run in (1, 3), self.material, run < 2)
-                out = lk.far_coefficients(*args, out, dead)
-            if not whole:
-                compiled.scatter(store, at, out)
-            elif n_dead and run == 4:
-                links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
+                args = (self.tree, self.geom, self._triangles_mm)
+                flags = (run in (1, 3), self.material, run < 2)
+                if whole:
+                    # A whole run's dead links come out zero, as ``Links.kill`` leaves them.
+                    dead = links.dead[lo:hi] if n_dead else None
+                    lk.far_coefficients(*args, links.recv[idx], links.emit[idx], *flags, store[:, :, at], dead)
+                else:
+                    lk.far_coefficients(*args, links.recv, links.emit, *flags, store, index=idx, shift=shift)
             seconds[run == 4] += time.perf_counter() - t
         return seconds
 

@@ -99,6 +99,35 @@ def test_far_coefficients_match(monkeypatch, scene):
             assert np.array_equal(c[:, :, ~dead], a[:, :, ~dead]) and np.array_equal(d[:, :, ~dead], b[:, :, ~dead])
 
 
+def test_far_coefficients_through_indices(monkeypatch, scene):
+    """With ``index``, the links ``r[index]``, ``e[index]`` go into the
+    columns ``index - shift`` of the store, exactly as computing them alone
+    and writing them there would (compiled and numpy alike), and the other
+    columns keep what they held."""
+    v, f, tree, g = scene
+    far, _, _, _ = lk.refine(tree, g, MARBLE, lk.Oracle.from_tolerance(0.1))
+    rng = np.random.default_rng(5)
+    leaf_emitters = far[tree.is_leaf[far[:, 1]]][:6000]
+    r, e = leaf_emitters[:, 0], leaf_emitters[:, 1]
+    for (gradients, shift), cubature in itertools.product(((True, 0), (False, 1000)), (False, True)):
+        # As a leaf run's links, from ``shift`` on (columns from 0).
+        index = np.sort(rng.choice(np.arange(shift, r.shape[0]), 1500, replace=False))
+        alone = lk.far_coefficients(tree, g, v[f], r[index], e[index], cubature, MARBLE, gradients)
+        for numpy_only in (False, True):
+            monkeypatch.setattr(compiled, "ENABLED", not numpy_only)
+            store = np.full((7 if gradients else 1, 3, r.shape[0] - shift + 10), -1.0, np.float32)
+            lk.far_coefficients(tree, g, v[f], r, e, cubature, MARBLE, gradients, store, index=index, shift=shift)
+            kept = np.ones(store.shape[2], bool)
+            kept[index - shift] = False
+            assert np.all(store[:, :, kept] == -1.0)
+            written = store[:, :, index - shift]
+            if numpy_only:
+                np.testing.assert_allclose(written, alone, rtol=1e-5, atol=2e-6 * np.abs(alone).max())
+            else:
+                assert np.array_equal(written, alone.astype(np.float32))
+        monkeypatch.setattr(compiled, "ENABLED", True)
+
+
 def test_changed_links_match(monkeypatch):
     """The tested links the oracle rejects or gives the other emitter rule,
     among all or among ``head``: the numpy code's, and by hand; enough
