@@ -244,21 +244,19 @@ class SubsurfaceSolver:
             if (hi - lo if whole else idx.size) == 0:
                 continue
             t = time.perf_counter()
-            if run < 2:
-                store, at, shift = links.cluster_coef, idx, 0
-            else:
-                store, shift = links.leaf_coef[None], kc
-                at = slice(lo - kc, hi - kc) if whole else idx - kc
+            # The store's columns of runs 2 on begin at kc.
+            store, shift = (links.cluster_coef, 0) if run < 2 else (links.leaf_coef[None], kc)
+            columns = slice(lo - shift, hi - shift)  # a whole run's
             if run == 4:
                 # Subsets through a copy of the store's type (so the kernel
                 # sees the types warm_up compiled).
                 r, e = _ends(links, idx)
-                out = store[:, :, at] if whole else np.empty((1, 3, r.size), dtype=store.dtype)
+                out = store[:, :, columns] if whole else np.empty((1, 3, r.size), dtype=store.dtype)
                 tol, spacing = self.oracle.form_factor_tolerance, self._spacing()
                 args = (self.tree, self._triangles_mm, self.geom, r, e, self.material, tol, out[0], spacing)
                 lk.near_coefficients(*args)
                 if not whole:
-                    compiled.scatter(store, at, out)
+                    compiled.scatter(store, idx - shift, out)
                 elif n_dead:
                     links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
             else:
@@ -267,7 +265,7 @@ class SubsurfaceSolver:
                 if whole:
                     # A whole run's dead links come out zero, as ``Links.kill`` leaves them.
                     dead = links.dead[lo:hi] if n_dead else None
-                    lk.far_coefficients(*args, links.recv[idx], links.emit[idx], *flags, store[:, :, at], dead)
+                    lk.far_coefficients(*args, links.recv[idx], links.emit[idx], *flags, store[:, :, columns], dead)
                 else:
                     lk.far_coefficients(*args, links.recv, links.emit, *flags, store, index=idx, shift=shift)
             seconds[run == 4] += time.perf_counter() - t
