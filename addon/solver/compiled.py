@@ -581,7 +581,7 @@ def far_coefficients(t64, t32, triangles, order, r, e, index, shift, cubature, g
 
 
 @_jit
-def gather_seen(recv, emit, rows, moments, pole, out):
+def gather_seen(recv, emit, rows, moments, pole, out, ranges):
     """``gather`` for leaf receivers (``rows`` (1, 3, k)), with the
     irradiance each receiver sees of its emitter
     (``evaluate.seen_irradiance``) from ``moments`` (n, 16), as
@@ -595,7 +595,10 @@ def gather_seen(recv, emit, rows, moments, pole, out):
     square roots and quotients are plain arithmetic over the block, which
     vectorises. For the 2.4M links to leaf receivers of the 32K sphere, on
     one thread: 19-20 ms, against 27-39 ms with the same arithmetic link by
-    link in scalar code, and 9-11 ms for the plain gather (noisy runs)."""
+    link in scalar code, and 9-11 ms for the plain gather (noisy runs).
+
+    Unless ``ranges`` (m, 2) is empty, only the links of its ranges
+    ``[start, stop)``, which must hold whole receivers' runs."""
     k = recv.shape[0]
     buf = np.empty((7, _BLOCK), np.float32)
     W, E0, E1, E2, P0, P1, P2 = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5], buf[6]
@@ -603,40 +606,46 @@ def gather_seen(recv, emit, rows, moments, pole, out):
     z0, z1, z2 = pole[1, 0], pole[1, 1], pole[1, 2]
     q0, q1, q2 = sg0 * sg0, sg1 * sg1, sg2 * sg2
     s0 = s1 = s2 = 0.0
-    cur = recv[0] if k else 0
-    for lo in range(0, k, _BLOCK):
-        m = min(_BLOCK, k - lo)
-        for j in range(m):
-            e, a = emit[lo + j], recv[lo + j]
-            w0, w1, w2 = moments[e, 4] - moments[a, 4], moments[e, 5] - moments[a, 5], moments[e, 6] - moments[a, 6]
-            W[j] = w0 * w0 + w1 * w1 + w2 * w2
-            E0[j], E1[j], E2[j] = moments[e, 0], moments[e, 1], moments[e, 2]
-            P0[j] = w0 * moments[e, 7] + w1 * moments[e, 8] + w2 * moments[e, 9]
-            P1[j] = w0 * moments[e, 10] + w1 * moments[e, 11] + w2 * moments[e, 12]
-            P2[j] = w0 * moments[e, 13] + w1 * moments[e, 14] + w2 * moments[e, 15]
-        for j in range(m):
-            s0_2, s1_2, s2_2 = W[j] + z0, W[j] + z1, W[j] + z2
-            E0[j] = max(E0[j] - (q0 / (_ONE + sg0 * math.sqrt(s0_2)) + _THREE / s0_2) * P0[j], _ZERO)
-            E1[j] = max(E1[j] - (q1 / (_ONE + sg1 * math.sqrt(s1_2)) + _THREE / s1_2) * P1[j], _ZERO)
-            E2[j] = max(E2[j] - (q2 / (_ONE + sg2 * math.sqrt(s2_2)) + _THREE / s2_2) * P2[j], _ZERO)
-        for j in range(m):
-            i, a = lo + j, recv[lo + j]
-            if a != cur:
-                out[cur, 0, 0], out[cur, 0, 1], out[cur, 0, 2] = out[cur, 0, 0] + s0, out[cur, 0, 1] + s1, \
-                    out[cur, 0, 2] + s2
-                s0 = s1 = s2 = 0.0
-                cur = a
-            s0, s1, s2 = s0 + rows[0, 0, i] * E0[j], s1 + rows[0, 1, i] * E1[j], s2 + rows[0, 2, i] * E2[j]
+    whole = ranges.shape[0] == 0
+    first = 0 if whole else ranges[0, 0]
+    cur = recv[first] if k else 0
+    for at in range(1 if whole else ranges.shape[0]):
+        start, stop = (0, k) if whole else (ranges[at, 0], ranges[at, 1])
+        for lo in range(start, stop, _BLOCK):
+            m = min(_BLOCK, stop - lo)
+            for j in range(m):
+                e, a = emit[lo + j], recv[lo + j]
+                w0, w1, w2 = moments[e, 4] - moments[a, 4], moments[e, 5] - moments[a, 5], moments[e, 6] - moments[a, 6]
+                W[j] = w0 * w0 + w1 * w1 + w2 * w2
+                E0[j], E1[j], E2[j] = moments[e, 0], moments[e, 1], moments[e, 2]
+                P0[j] = w0 * moments[e, 7] + w1 * moments[e, 8] + w2 * moments[e, 9]
+                P1[j] = w0 * moments[e, 10] + w1 * moments[e, 11] + w2 * moments[e, 12]
+                P2[j] = w0 * moments[e, 13] + w1 * moments[e, 14] + w2 * moments[e, 15]
+            for j in range(m):
+                s0_2, s1_2, s2_2 = W[j] + z0, W[j] + z1, W[j] + z2
+                E0[j] = max(E0[j] - (q0 / (_ONE + sg0 * math.sqrt(s0_2)) + _THREE / s0_2) * P0[j], _ZERO)
+                E1[j] = max(E1[j] - (q1 / (_ONE + sg1 * math.sqrt(s1_2)) + _THREE / s1_2) * P1[j], _ZERO)
+                E2[j] = max(E2[j] - (q2 / (_ONE + sg2 * math.sqrt(s2_2)) + _THREE / s2_2) * P2[j], _ZERO)
+            for j in range(m):
+                i, a = lo + j, recv[lo + j]
+                if a != cur:
+                    out[cur, 0, 0], out[cur, 0, 1], out[cur, 0, 2] = out[cur, 0, 0] + s0, out[cur, 0, 1] + s1, \
+                        out[cur, 0, 2] + s2
+                    s0 = s1 = s2 = 0.0
+                    cur = a
+                s0, s1, s2 = s0 + rows[0, 0, i] * E0[j], s1 + rows[0, 1, i] * E1[j], s2 + rows[0, 2, i] * E2[j]
     if k:
         out[cur, 0, 0], out[cur, 0, 1], out[cur, 0, 2] = out[cur, 0, 0] + s0, out[cur, 0, 1] + s1, out[cur, 0, 2] + s2
 
 
 @_jit
-def gather(recv, emit, rows, E_channels, moments, out, starts):
+def gather(recv, emit, rows, E_channels, moments, out, starts, ends):
     """``evaluate.gather`` for one coefficient (leaf receivers) or seven
     (cluster receivers): adds to ``out`` (n, c, 3) the sum over links of
     ``rows[:, :, link] * E_channels[:, emit]``; runs of one receiver (from
     ``starts``, or of length one if ``starts`` is empty) sum in registers.
+    Unless ``ends`` is empty, the runs are ``[starts[i], ends[i])`` (some of
+    them only).
     Unless ``moments`` (as ``gather_seen``'s) is empty, the irradiance is
     the one each cluster receiver sees of its emitter, through the link's
     position gradient (minus the one in the emitter's position).
@@ -652,7 +661,7 @@ def gather(recv, emit, rows, E_channels, moments, out, starts):
     use = moments.shape[0] > 0
     for run in range(runs):
         lo = starts[run] if g else run
-        hi = (starts[run + 1] if run + 1 < g else k) if g else run + 1
+        hi = ends[run] if ends.shape[0] else ((starts[run + 1] if run + 1 < g else k) if g else run + 1)
         a = recv[lo]
         if c == 1:
             s0 = s1 = s2 = 0.0
@@ -695,6 +704,65 @@ def gather(recv, emit, rows, E_channels, moments, out, starts):
         o[4, 0], o[4, 1], o[4, 2] = o[4, 0] + s40, o[4, 1] + s41, o[4, 2] + s42
         o[5, 0], o[5, 1], o[5, 2] = o[5, 0] + s50, o[5, 1] + s51, o[5, 2] + s52
         o[6, 0], o[6, 1], o[6, 2] = o[6, 0] + s60, o[6, 1] + s61, o[6, 2] + s62
+
+
+@_jit
+def changed_sources(E_channels, moments, components, kept_E, kept_moments, kept_components, rtol, out, first, last):
+    """``SubsurfaceSolver._regather``: for nodes [first, last), whether the
+    sources the gather reads of them changed from those the kept sums were
+    gathered with (``kept_E`` (3, n), ``kept_moments`` (n, 16),
+    ``kept_components`` (7, n)), which then become theirs: the geometry
+    (``components``, the moments' centroid) at all, the irradiance and
+    moments by more than ``rtol`` of the largest of them (so that a kept
+    sum is never further off than that)."""
+    for i in range(first, last):
+        scale = 0.0
+        for c in range(3):
+            scale = max(scale, abs(E_channels[c, i]), abs(moments[i, c]))
+        for c in range(7, 16):
+            scale = max(scale, abs(moments[i, c]))
+        tol = rtol * scale
+        change = False
+        for c in range(7):
+            change |= components[c, i] != kept_components[c, i]
+        for c in range(3):
+            change |= abs(E_channels[c, i] - kept_E[c, i]) > tol
+        for c in range(16):
+            d = abs(moments[i, c] - kept_moments[i, c])
+            change |= d > tol if (c < 4 or c >= 7) else d != 0.0
+        out[i] = change
+        if change:
+            for c in range(7):
+                kept_components[c, i] = components[c, i]
+            for c in range(3):
+                kept_E[c, i] = E_channels[c, i]
+            for c in range(16):
+                kept_moments[i, c] = moments[i, c]
+
+
+@_jit
+def dirty_runs(recv, emit, changed, starts, lo, hi, dirty, first, last):
+    """``SubsurfaceSolver._dirty_runs`` for the receivers' runs
+    ``starts[first:last]`` of the links ``[lo, hi)`` (``starts`` from
+    ``lo``): a receiver not yet ``dirty`` becomes so at its run's first link
+    whose emitter ``changed``. (Threads may store the same True at once.)"""
+    for j in range(first, last):
+        start = lo + starts[j]
+        stop = lo + starts[j + 1] if j + 1 < starts.shape[0] else hi
+        a = recv[start]
+        if dirty[a]:
+            continue
+        for i in range(start, stop):
+            if changed[emit[i]]:
+                dirty[a] = True
+                break
+
+
+@_jit
+def mark(recv, idx, dirty, first, last):
+    """``dirty[recv[idx[first:last]]] = True``."""
+    for j in range(first, last):
+        dirty[recv[idx[j]]] = True
 
 
 @_jit

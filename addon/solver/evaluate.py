@@ -13,6 +13,7 @@ from . import compiled
 _CHUNK = 1 << 16
 # ``gather``'s moments when its emitters are leaves.
 _NO_MOMENTS, _NO_POLE = np.zeros((0, 16), np.float32), np.zeros((2, 3), np.float32)
+_NO_RANGES, _NO_ENDS = np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
 
 
 def pull_up(tree, geom, E):
@@ -148,9 +149,11 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None, emitters=
 
         def kernel(span, into, run_starts):
             if seen:
-                compiled.gather_seen(recv[span], emit[span], rows[:, :, span], moments, pole, into)
+                compiled.gather_seen(recv[span], emit[span], rows[:, :, span], moments, pole, into, _NO_RANGES)
             else:
-                compiled.gather(recv[span], emit[span], rows[:, :, span], E_channels, moments, into, run_starts)
+                compiled.gather(
+                    recv[span], emit[span], rows[:, :, span], E_channels, moments, into, run_starts, _NO_ENDS
+                )
 
         if starts is None:
             # Unsorted links: each thread adds into its own copy of ``out``,
@@ -208,6 +211,34 @@ def gather(recv, emit, rows, E_channels, out, starts=None, spare=None, emitters=
         vals = products(recv[lo:hi], emit[lo:hi], rows[:, :, lo:hi])
         sums = np.add.reduceat(vals.reshape(c * 3, -1), starts[a:b] - lo, axis=1)
         out[recv[starts[a:b]]] += sums.reshape(c, 3, -1).transpose(2, 0, 1)
+    return out
+
+
+def gather_runs(recv, emit, rows, E_channels, out, starts, ends, emitters=None):
+    """``gather`` (compiled kernels) of the receivers' runs ``[starts[i],
+    ends[i])`` (sorted, each one receiver's links: some of a sorted run's)
+    only: the same sums, in the same order, as a ``gather`` of the whole
+    run gives those receivers."""
+    if starts.size == 0:
+        return out
+    moments, pole = emitters if emitters is not None else (_NO_MOMENTS, _NO_POLE)
+    seen = rows.shape[0] == 1 and moments.shape[0] > 0
+    # Pieces of whole runs, about ``compiled.CHUNK`` links each.
+    total = np.cumsum(ends - starts)
+    cut = np.unique(np.r_[0, np.searchsorted(total, np.arange(compiled.CHUNK, total[-1], compiled.CHUNK)), starts.size])
+
+    def part(a, b):
+        lo, hi = cut[a], cut[b]
+        if seen:
+            # Consecutive runs as one range.
+            s, e = starts[lo:hi], ends[lo:hi]
+            new = np.r_[True, s[1:] != e[:-1]]
+            ranges = np.stack([s[new], np.r_[e[:-1][new[1:]], e[-1]]], axis=1)
+            compiled.gather_seen(recv, emit, rows, moments, pole, out, ranges)
+        else:
+            compiled.gather(recv, emit, rows, E_channels, moments, out, starts[lo:hi], ends[lo:hi])
+
+    compiled.parallel_map(part, cut.size - 1, 1)
     return out
 
 

@@ -11,13 +11,15 @@ deforms, in the evaluation modes of section 5.5:
 
 import threading
 import time
+import weakref
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import compiled
 from . import links as lk
 from .arena import FRESH, Arena
-from .evaluate import emitter_table, gather, pull_up, push_down
+from .evaluate import emitter_table, gather, gather_runs, pull_up, push_down
 from .hierarchy import node_geometry
 from .hierarchy_clusters import build_cluster_tree
 from .hierarchy_subdivision import build_subdivision_tree, levels_for
@@ -44,6 +46,31 @@ _BODY_LINKS = 4
 _BODY_PAYS = 4
 _BODY_RETRY = 8
 HIERARCHIES = ("auto", "clusters", "subdivision")
+# Shares of the links whose coefficients a solve changes, and of the nodes
+# whose sums must be gathered again, beyond which all are (``_regather``).
+_REGATHER_SHARE = 0.5
+_DIRTY_SHARE = 0.8
+# A node's irradiance and moments count as changed (``compiled.changed_sources``)
+# beyond this much of the largest of them: their prefix sums over the tree
+# order (``evaluate.pull_up``, ``emitter_table``) move every node's by
+# rounding when one leaf's changes.
+_SOURCE_RTOL = 2.0**-20
+
+
+@dataclass
+class _Kept:
+    """The sums of the last solve's gather over its parts sorted by receiver
+    (``parts``, weak references), and the sources they were gathered from:
+    the irradiance per channel, the emitters' moments, the nodes' components
+    (``links.components``) and the scale (``SubsurfaceSolver._sums``)."""
+
+    parts: list
+    acc: np.ndarray
+    leaf: np.ndarray
+    E_channels: np.ndarray
+    moments: np.ndarray
+    components: np.ndarray
+    peak: float
 
 
 class SubsurfaceSolver:
@@ -185,6 +212,10 @@ class SubsurfaceSolver:
         self._link_stats = {}
         self._geometry_seconds = 0.0
         self._arena = Arena()  # the on-the-fly mode's rounds' buffers, kept between solves
+        # For a partial gather (``_regather``): the last solve's sums, per
+        # part (by id) the links recomputed since, and the killed links'
+        # receivers.
+        self._kept, self._touched, self._killed = None, {}, []
         self._geometry()
 
     # -- geometry and material -------------------------------------------------
@@ -232,6 +263,7 @@ class SubsurfaceSolver:
         seconds = [0.0, 0.0]
         kc = int(links.bounds[2])
         cuts = None if redo is None else np.searchsorted(redo, links.bounds)
+        self._touch(links, redo=slice(None) if redo is None else redo)
         for run in range(len(lk.RUNS)):
             lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
             # A run whose live links are all redone (``redo`` holds live
@@ -270,6 +302,15 @@ class SubsurfaceSolver:
                     lk.far_coefficients(*args, links.recv, links.emit, *flags, store, index=idx, shift=shift)
             seconds[run == 4] += time.perf_counter() - t
         return seconds
+
+    def _touch(self, links, redo=None, killed=None):
+        """Note for ``_regather`` that the links ``redo`` (indices, or a
+        slice) of ``links`` get new coefficients, or that links to the
+        receivers ``killed`` die."""
+        if redo is not None:
+            self._touched[id(links)] = redo
+        if killed is not None:
+            self._killed.append(killed)
 
     def _spacing(self):
         """The near links' sample spacing, mm, for ``near_field`` (None: the
@@ -592,6 +633,7 @@ class SubsurfaceSolver:
             changed = changed if dense else idx[changed]
             p.kill(changed)
             redo[changed] = False
+            self._touch(p, killed=p.recv[changed])
         start = np.concatenate(restart)
         far, cubature, near, more = lk.refine(
             self.tree, self.geom, self.material, self.oracle, start=(start[:, 0], start[:, 1])
@@ -664,7 +706,7 @@ class SubsurfaceSolver:
             t = time.perf_counter()
             B = self._evaluate(parts, E_node, E_leaf, per_leaf)
             t_gather = time.perf_counter() - t
-        self._moved = False
+        self._moved, self._touched, self._killed = False, {}, []
         t2 = time.perf_counter()
         self.stats.update(
             self._link_stats,
@@ -716,7 +758,7 @@ class SubsurfaceSolver:
         )  # fmt: skip
         return self._finish(sums, per_leaf), float(seconds[2])
 
-    def _sums(self, E_node, E_leaf, spare=False, arena=FRESH):
+    def _sums(self, E_node, E_leaf, spare=False, arena=FRESH, sources=None):
         """What the gathers add into, from ``E_node`` (n, 3), the irradiance
         pulled up to every node (``pull_up``) from ``E_leaf`` (L, 3): the
         sums at cluster receivers (n, 7, 3; all 7 coefficients) and at
@@ -726,19 +768,26 @@ class SubsurfaceSolver:
         precision (a mixed product is twice as slow), scaled to at most 1 so
         that none overflows or underflows it, that scale, and what
         ``gather`` needs for the irradiance that receivers see of cluster
-        emitters (their moments). The sums are in buffers of ``arena``
-        (``arena.Arena``)."""
+        emitters (their moments), unless given (``_sources``). The sums are
+        in buffers of ``arena`` (``arena.Arena``)."""
+        threads = compiled.THREADS if spare and compiled.ENABLED else 1
+        acc = [arena.zeros(f"acc{i}", (self.tree.n_nodes, 7, 3), np.float64) for i in range(threads)]
+        leaf = [arena.zeros(f"leaf{i}", (self.tree.n_leaves, 1, 3), np.float64) for i in range(threads)]
+        return acc, leaf, *(sources or self._sources(E_node, E_leaf))
+
+    def _sources(self, E_node, E_leaf):
+        """``_sums`` but for the sums: the irradiance per channel, its scale
+        and the emitters."""
         peak = float(E_node.max(initial=0.0)) or 1.0
         E_channels = np.ascontiguousarray(E_node.T / peak, dtype=lk.COEF_DTYPE)
         moments = emitter_table(self.tree, self.geom, E_leaf, E_node, peak)
         emitters = moments, np.array([self.material.sigma_tr, self.material.z_r**2], dtype=lk.COEF_DTYPE)
-        threads = compiled.THREADS if spare and compiled.ENABLED else 1
-        acc = [arena.zeros(f"acc{i}", (self.tree.n_nodes, 7, 3), np.float64) for i in range(threads)]
-        leaf = [arena.zeros(f"leaf{i}", (self.tree.n_leaves, 1, 3), np.float64) for i in range(threads)]
-        return acc, leaf, E_channels, peak, emitters
+        return E_channels, peak, emitters
 
-    def _gather(self, links, sums):
-        """Add the transport of ``links`` to ``sums`` (``_sums``)."""
+    def _gather(self, links, sums, dirty=None):
+        """Add the transport of ``links`` to ``sums`` (``_sums``); with
+        ``dirty`` (n,) bool, only that of the links to those receivers
+        (``links`` sorted by receiver)."""
         acc, leaf, E_channels, _, emitters = sums
         starts = self._gather_starts(links)
         kc = int(links.bounds[2])
@@ -748,17 +797,117 @@ class SubsurfaceSolver:
                 rows, out = links.cluster_coef[:, :, lo:hi], acc
             else:
                 rows, out = links.leaf_coef[None, :, lo - kc : hi - kc], leaf
-            spare = out[1:] if len(out) > 1 and starts[run] is None else None
             point = emitters if run in (0, 2) else None  # the other runs' emitters are leaves
-            gather(links.recv[lo:hi], links.emit[lo:hi], rows, E_channels, out[0], starts[run], spare, point)
+            recv, emit = links.recv[lo:hi], links.emit[lo:hi]
+            if dirty is None:
+                spare = out[1:] if len(out) > 1 and starts[run] is None else None
+                gather(recv, emit, rows, E_channels, out[0], starts[run], spare, point)
+            elif starts[run] is not None:
+                pick = dirty[recv[starts[run]]]
+                ends = np.r_[starts[run][1:], hi - lo]
+                gather_runs(recv, emit, rows, E_channels, out[0], starts[run][pick], ends[pick], point)
 
     def _evaluate(self, parts, E_node, E_leaf, per_leaf=False):
         """B per input face (or per leaf) from ``E_node`` (n, 3), the
-        irradiance pulled up to every node (``pull_up``) from ``E_leaf``."""
-        sums = self._sums(E_node, E_leaf)
-        for links in parts:
+        irradiance pulled up to every node (``pull_up``) from ``E_leaf``:
+        the gather of ``parts``, or of what changed in them (``_regather``)."""
+        sources = self._sources(E_node, E_leaf)
+        done = self._regather(parts, sources)
+        if done is None:
+            sums = self._sums(E_node, E_leaf, sources=sources)[:2]
+        elif done < len(parts):
+            sums = [self._kept.acc.copy()], [self._kept.leaf.copy()]
+        else:
+            sums = [self._kept.acc], [self._kept.leaf]  # read only from here on
+        sums = (*sums, *sources)
+        for links in parts[done or 0 :]:
             self._gather(links, sums)
         return self._finish(sums, per_leaf)
+
+    def _regather(self, parts, sources):
+        """The gather of the leading ``parts`` sorted by receiver into the
+        kept sums (``_Kept``), again only for the receivers whose sums can
+        have changed since the last solve; returns how many parts (None: no
+        sums are kept, every part is gathered afresh).
+
+        A receiver's sums change where one of its links got new
+        coefficients or was killed (``_relink_stale``), is in a part the
+        last solve did not have (a merge's), or one of its ends changed (its
+        irradiance, moments or geometry); the others' are the last solve's,
+        bitwise what a gather now would give, as the parts' order is the
+        same. On a Suzanne pose half the links need it. Not for whole-mesh
+        deformations, where every link changes, and not with the numpy code
+        (which gathers everything).
+        """
+        n_sorted = next((i for i, p in enumerate(parts) if not p.by_receiver), len(parts))
+        if not compiled.ENABLED or self.mode == "on-the-fly" or n_sorted == 0:
+            self._kept = None
+            return None
+        ordered = parts[:n_sorted]
+        touched = [self._touched.get(id(p)) for p in ordered]
+        n_touched = sum(k.size for k in self._killed) + sum(
+            p.count if isinstance(redo, slice) else redo.size
+            for p, redo in zip(ordered, touched, strict=True)
+            if redo is not None
+        )
+        if n_touched > _REGATHER_SHARE * sum(p.count for p in ordered):
+            self._kept = None
+            return None
+        E_channels, peak, (moments, _) = sources
+        components = lk.components(self.geom, np.float32)
+        kept = self._kept
+        alive = {} if kept is None or kept.peak != peak else {id(ref()): ref() for ref in kept.parts}
+        old = [alive.get(id(p)) is p for p in ordered]
+        dirty = None
+        if any(old):
+            changed = np.empty(self.tree.n_nodes, bool)
+            args = (E_channels, moments, components, kept.E_channels, kept.moments, kept.components)
+            compiled.parallel_map(
+                lambda lo, hi: compiled.changed_sources(*args, _SOURCE_RTOL, changed, lo, hi), changed.size
+            )
+            dirty = changed.copy()
+            # Also those of the parts gone since (merged into a new one, or
+            # emptied).
+            for k in self._killed:
+                dirty[k] = True
+            for p, redo, was in zip(ordered, touched, old, strict=True):
+                if not was or isinstance(redo, slice):
+                    dirty[p.recv] = True
+                    continue
+                if redo is not None:
+                    compiled.parallel_map(
+                        lambda lo, hi, p=p, redo=redo: compiled.mark(p.recv, redo, dirty, lo, hi), redo.size
+                    )
+                self._dirty_runs(p, changed, dirty)
+            if np.count_nonzero(dirty) > _DIRTY_SHARE * dirty.size:
+                dirty = None
+        if dirty is not None:
+            acc, leaf = kept.acc, kept.leaf
+            acc[dirty] = 0.0
+            leaf[dirty[: self.tree.n_leaves]] = 0.0
+        else:
+            acc = np.zeros((self.tree.n_nodes, 7, 3))
+            leaf = np.zeros((self.tree.n_leaves, 1, 3))
+        into = ([acc], [leaf], *sources)
+        for p in ordered:
+            self._gather(p, into, dirty)
+        if dirty is None:
+            tables = E_channels.copy(), moments.copy(), components.copy()
+        else:
+            tables = kept.E_channels, kept.moments, kept.components
+        self._kept = _Kept([weakref.ref(p) for p in ordered], acc, leaf, *tables, peak)
+        return n_sorted
+
+    def _dirty_runs(self, links, changed, dirty):
+        """Mark ``dirty`` (n,) the receivers of ``links`` (sorted) that have
+        an emitter ``changed`` (n,) bool."""
+        starts = self._gather_starts(links)
+        for run in range(len(lk.RUNS)):
+            if starts[run] is None:
+                continue
+            lo, hi = int(links.bounds[run]), int(links.bounds[run + 1])
+            args = (links.recv, links.emit, changed, starts[run], lo, hi, dirty)
+            compiled.parallel_map(lambda a, b, args=args: compiled.dirty_runs(*args, a, b), starts[run].size)
 
     def _finish(self, sums, per_leaf):
         """B per input face (or per leaf) from the gathered ``sums``: pushed

@@ -1002,3 +1002,55 @@ def test_turned_gradients_with_rigid_bodies_match(monkeypatch):
     turnable = np.ones(within.shape[0], dtype=bool)
     turnable[:kc] = ~bad_frames
     np.testing.assert_allclose(coef_a[:, :, turnable], coef_frames[:, :, turnable], rtol=1e-4, atol=1e-5 * scale)
+
+
+def test_partial_gather_is_the_full_gather(monkeypatch):
+    """Gathering again only the receivers whose sums can have changed
+    (``SubsurfaceSolver._regather``) gives bitwise the B of gathering every
+    link (to the rounding of the sources it ignores), over bumps (partial gathers), a light change alone, a brighter
+    light (a new scale: a full gather), an update budget's deferred links
+    and the solve that settles them, enough parts for merges, and a new
+    material. It does gather partly (counted), and a detection that misses
+    the receivers of changed emitters shows."""
+    import addon.solver.subsurface as ss
+
+    from .meshes import grid
+    from .test_subsurface import _bump
+
+    v, f = grid(16, size=60.0)
+    E = np.random.default_rng(3).uniform(0.5, 1.0, (len(f), 3))
+    dim = E.copy()
+    dim[np.flatnonzero(E.max(axis=1) < 0.9)[:20]] *= 0.5  # the peak stays
+    heights = [0.4 * k for k in range(1, 16)]
+
+    def sequence(s):
+        out = [s.face_radiosity(E)]
+        for k, h in enumerate(heights):
+            if k == 3:
+                out += [s.face_radiosity(dim), s.face_radiosity(2.0 * dim), s.face_radiosity(E)]
+            s.update_budget = 200 if k == 5 else None
+            s.update_geometry(_bump(v, h))
+            out.append(s.face_radiosity(E))
+            if k == 5:
+                out.append(s.face_radiosity(E))
+            if k == 12:
+                s.set_material(Material.preset("skin1"))
+        return out, s
+
+    partial = []
+    runs = ss.gather_runs
+    monkeypatch.setattr(ss, "gather_runs", lambda *a: partial.append(a[5].size) or runs(*a))
+    fast, solver = sequence(SubsurfaceSolver(v, f, MARBLE, mode="incremental"))
+    counted = len(partial)
+    full_solver = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    monkeypatch.setattr(full_solver, "_regather", lambda parts, sums: None)
+    full, full_solver = sequence(full_solver)
+    assert len(partial) == counted > 10 and sum(partial) > 0
+    assert max(len(p) for p in (solver._links, full_solver._links)) > 1
+    # Sources that changed by less than ``_SOURCE_RTOL`` keep the sums of
+    # those the last gather read.
+    error = max(float(np.abs(a - b).max() / b.max()) for a, b in zip(fast, full, strict=True))
+    assert error < 1e-5, error
+    monkeypatch.setattr(compiled, "dirty_runs", lambda *args: None)
+    missed, _ = sequence(SubsurfaceSolver(v, f, MARBLE, mode="incremental"))
+    assert max(float(np.abs(a - b).max() / b.max()) for a, b in zip(missed, full, strict=True)) > 1e-3
