@@ -987,6 +987,10 @@ def warm_up():
                 for w in (cap, v * np.array([1.0, 1.0, 1.2]), v * np.array([1.0, 1.1, 1.3])):
                     s.update_geometry(w)
                     s.face_radiosity(E)
+                # Two new irradiances that differ in a patch: the second
+                # gathers only what changed (``_regather``).
+                for k in (1, 2):
+                    s.face_radiosity(np.where(np.arange(len(f))[:, None] < 8 * k, 0.5, 1.0) * E)
                 if mode == "incremental":
                     # An update budget's ranking, and the merge of parts
                     # that many updates lead to.
@@ -995,11 +999,13 @@ def warm_up():
                     s.face_radiosity(E)
                     lk.concatenate(s._links)
             # A full history's turnover, which takes many updates to reach,
-            # and the renumbering of epochs when rows go but more than one
-            # stays (the sequence above leaves one).
+            # the renumbering of epochs when rows go but more than one stays
+            # (the sequence above leaves one), and the partial gather's
+            # receivers of recomputed links.
             one, none = np.zeros(1, np.int64), np.zeros(1, bool)
             compiled.oldest_links(np.zeros(1, np.uint8), none, one, one, none, 0, none.copy(), 0, 1)
             compiled.renumber_epochs(np.zeros(1, np.uint8), none, np.zeros(256, np.uint8), 0, 1)
+            compiled.mark(np.zeros(1, lk.NODE_DTYPE), one, none.copy(), 0, 1)
             lights = [Light("POINT", np.ones(3), position=np.array([200.0, 0.0, 0.0])), Light("SUN", np.ones(3))]
             face_irradiance(v, f, lights, None, 1.3)
         except Exception as exc:
