@@ -834,8 +834,9 @@ class SubsurfaceSolver:
         coefficients or was killed (``_relink_stale``), is in a part the
         last solve did not have (a merge's), or one of its ends changed (its
         irradiance, moments or geometry); the others' are the last solve's,
-        bitwise what a gather now would give, as the parts' order is the
-        same. On a Suzanne pose half the links need it. Not for whole-mesh
+        what a gather now would give (the same sums in the same order), to
+        the rounding of sources taken as unchanged (``_SOURCE_RTOL``). On a
+        Suzanne pose half the links need it. Not for whole-mesh
         deformations, where every link changes, and not with the numpy code
         (which gathers everything).
         """

@@ -1006,12 +1006,13 @@ def test_turned_gradients_with_rigid_bodies_match(monkeypatch):
 
 def test_partial_gather_is_the_full_gather(monkeypatch):
     """Gathering again only the receivers whose sums can have changed
-    (``SubsurfaceSolver._regather``) gives bitwise the B of gathering every
-    link (to the rounding of the sources it ignores), over bumps (partial gathers), a light change alone, a brighter
-    light (a new scale: a full gather), an update budget's deferred links
-    and the solve that settles them, enough parts for merges, and a new
-    material. It does gather partly (counted), and a detection that misses
-    the receivers of changed emitters shows."""
+    (``SubsurfaceSolver._regather``) gives the B of gathering every link,
+    to the rounding of the sources it takes as unchanged, over bumps
+    (partial gathers), a light change alone, a brighter light (a new scale:
+    a full gather), an update budget's deferred links and the solve that
+    settles them, a merge of parts, and a new material. It does gather
+    partly (counted), and a detection that misses the receivers of changed
+    emitters shows."""
     import addon.solver.subsurface as ss
 
     from .meshes import grid
@@ -1035,22 +1036,23 @@ def test_partial_gather_is_the_full_gather(monkeypatch):
                 out.append(s.face_radiosity(E))
             if k == 12:
                 s.set_material(Material.preset("skin1"))
-        return out, s
+        return out
 
-    partial = []
-    runs = ss.gather_runs
+    partial, merges = [], []
+    runs, merge = ss.gather_runs, ss._merge
     monkeypatch.setattr(ss, "gather_runs", lambda *a: partial.append(a[5].size) or runs(*a))
-    fast, solver = sequence(SubsurfaceSolver(v, f, MARBLE, mode="incremental"))
+    monkeypatch.setattr(ss, "_merge", lambda parts: merges.append(len(parts)) or merge(parts))
+    fast = sequence(SubsurfaceSolver(v, f, MARBLE, mode="incremental"))
     counted = len(partial)
     full_solver = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
-    monkeypatch.setattr(full_solver, "_regather", lambda parts, sums: None)
-    full, full_solver = sequence(full_solver)
+    monkeypatch.setattr(full_solver, "_regather", lambda parts, sources: None)
+    full = sequence(full_solver)
     assert len(partial) == counted > 10 and sum(partial) > 0
-    assert max(len(p) for p in (solver._links, full_solver._links)) > 1
+    assert merges
     # Sources that changed by less than ``_SOURCE_RTOL`` keep the sums of
     # those the last gather read.
     error = max(float(np.abs(a - b).max() / b.max()) for a, b in zip(fast, full, strict=True))
     assert error < 1e-5, error
     monkeypatch.setattr(compiled, "dirty_runs", lambda *args: None)
-    missed, _ = sequence(SubsurfaceSolver(v, f, MARBLE, mode="incremental"))
+    missed = sequence(SubsurfaceSolver(v, f, MARBLE, mode="incremental"))
     assert max(float(np.abs(a - b).max() / b.max()) for a, b in zip(missed, full, strict=True)) > 1e-3
