@@ -893,7 +893,9 @@ class SubsurfaceSolver:
         for p in ordered:
             self._gather(p, into, dirty)
         if dirty is None:
-            tables = E_channels.copy(), moments.copy(), components.copy()
+            # This solve's irradiance and moments are its own (made afresh);
+            # the components are the geometry's, which it keeps.
+            tables = E_channels, moments, components.copy()
         else:
             tables = kept.E_channels, kept.moments, kept.components
         self._kept = _Kept([weakref.ref(p) for p in ordered], acc, leaf, *tables, peak)
