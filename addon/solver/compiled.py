@@ -1517,6 +1517,128 @@ def _pair_setup(n, first, tri_index, point_index, points, normals, triangles, de
         HN[ib] = c0[ib] * N0[ib] + c1[ib] * N1[ib] + c2[ib] * N2[ib]
 
 
+# ``_half_angle``: the minimax polynomial of atan on [0, 1] (within 1.7e-6).
+_ATAN_P = tuple(_F(c) for c in (0.99997726, -0.33262347, 0.19354346, -0.11643287, 0.05265332, -0.01172120))
+_HALF_PI, _PI = _F(np.pi / 2), _F(np.pi)
+
+
+@_jit
+def _half_angle(y, x):
+    """``atan2(y, x)`` for ``y >= 0`` in plain arithmetic (within 2e-6), so
+    that loops over it vectorise."""
+    ax = abs(x)
+    wide = y > ax
+    big, small = (y, ax) if wide else (ax, y)
+    t = small / (big + _TINY)
+    t2 = t * t
+    p0, p1, p2, p3, p4, p5 = _ATAN_P
+    a = t * (p0 + t2 * (p1 + t2 * (p2 + t2 * (p3 + t2 * (p4 + t2 * p5)))))
+    a = _HALF_PI - a if wide else a
+    return _PI - a if x < _ZERO else a
+
+
+# fmt: off
+@_jit
+def near_estimate(tri, t64, t32, r, e, moved, offset, z, sigma, clearance, degenerate, ref, coef, lo, hi, out):
+# fmt: on
+    """``links.near_estimate`` for the near links [lo, hi) of ``r``, ``e``
+    (leaves; ``tri`` (L, 9) float32: their triangles' corners; ``t64``,
+    ``t32``: ``NodeGeometry.far_table``, a receiver's centroid and normal in
+    one cache line): each channel's estimate into ``out[:, i]``, or,
+    with ``ref`` (2, 3, k) not empty, the largest relative change from its
+    estimates ``ref[0]`` over the channels into ``out[0, i]`` (inf where the
+    estimate or ``ref`` is not positive and finite, uncomputed where
+    ``ref[0]`` is not; zero, uncomputed, where ``moved`` (L,) is not empty
+    and neither end is in it), and, unless
+    ``coef`` (3, k) is empty, where the change is finite, ``ref[1]`` times
+    the estimate's ratio to ``ref[0]`` into ``coef[:, i]``. An emitter whose
+    doubled area is within ``degenerate`` times its longest edge squared,
+    or a receiver without a normal, has no estimate (NaN: its change reads
+    inf).
+
+    Per pole (``offset``, ``z``, ``sigma``, ``clearance`` (6,) float32), the
+    Van Oosterom and Strackee solid angle of the emitter's triangle seen
+    from the pole, over the pole's height above its plane (at least the
+    clearance), times ``z (1 + u) e^(-u)``, ``u = sigma s`` at the distance
+    ``s`` to the triangle's centroid; real and virtual poles summed. Blocks
+    of links: each link's corners relative to the receiver's centroid give
+    products that are affine or quadratic in the pole's offset along its
+    normal, then each pole is plain arithmetic over the block."""
+    work = np.empty((14, _BLOCK), np.float32)
+    inv_m, det, dN, na, nb, nc, aa, bb, cc, ab, ac, bc, gn, gg = (work[0], work[1], work[2], work[3], work[4],
+        work[5], work[6], work[7], work[8], work[9], work[10], work[11], work[12], work[13])  # fmt: skip
+    g = np.empty((3, _BLOCK), np.float32)
+    mantissa, bits = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.int32)
+    two = bits.view(np.float32)
+    src = np.empty(_BLOCK, np.int64)
+    compare, some, follow = ref.shape[2] > 0, moved.shape[0] > 0, coef.shape[1] > 0
+    for start in range(lo, hi, _BLOCK):
+        m = 0
+        for i in range(start, min(start + _BLOCK, hi)):
+            if some and not (moved[r[i]] or moved[e[i]]):
+                out[0, i] = _ZERO
+            elif compare and not (ref[0, 0, i] > _ZERO and ref[0, 1, i] > _ZERO and ref[0, 2, i] > _ZERO):
+                out[0, i] = np.float32(np.inf)
+            else:
+                src[m] = i
+                m += 1
+        for j in range(m):
+            a, b = r[src[j]], e[src[j]]
+            x0, x1, x2, n0, n1, n2 = t64[a, 0], t64[a, 1], t64[a, 2], t32[a, 6], t32[a, 7], t32[a, 8]
+            a0, a1, a2 = _F(tri[b, 0] - x0), _F(tri[b, 1] - x1), _F(tri[b, 2] - x2)
+            b0, b1, b2 = _F(tri[b, 3] - x0), _F(tri[b, 4] - x1), _F(tri[b, 5] - x2)
+            c0, c1, c2 = _F(tri[b, 6] - x0), _F(tri[b, 7] - x1), _F(tri[b, 8] - x2)
+            u0, u1, u2, v0, v1, v2 = b0 - a0, b1 - a1, b2 - a2, c0 - a0, c1 - a1, c2 - a2
+            m0, m1, m2 = u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0
+            area2 = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+            w0, w1, w2 = v0 - u0, v1 - u1, v2 - u2
+            longest = max(u0 * u0 + u1 * u1 + u2 * u2, v0 * v0 + v1 * v1 + v2 * v2, w0 * w0 + w1 * w1 + w2 * w2)
+            flat = not area2 > degenerate * longest or not n0 * n0 + n1 * n1 + n2 * n2 > _ZERO
+            inv_m[j] = np.float32(np.nan) if flat else _ONE / area2
+            det[j] = a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2) + a2 * (b0 * c1 - b1 * c0)
+            dN[j] = n0 * m0 + n1 * m1 + n2 * m2
+            pa, pb, pc = a0 * n0 + a1 * n1 + a2 * n2, b0 * n0 + b1 * n1 + b2 * n2, c0 * n0 + c1 * n1 + c2 * n2
+            qa, qb, qc = a0 * a0 + a1 * a1 + a2 * a2, b0 * b0 + b1 * b1 + b2 * b2, c0 * c0 + c1 * c1 + c2 * c2
+            qab, qac, qbc = a0 * b0 + a1 * b1 + a2 * b2, a0 * c0 + a1 * c1 + a2 * c2, b0 * c0 + b1 * c1 + b2 * c2
+            na[j], nb[j], nc[j], aa[j], bb[j], cc[j], ab[j], ac[j], bc[j] = pa, pb, pc, qa, qb, qc, qab, qac, qbc
+            gn[j] = (pa + pb + pc) / _THREE
+            gg[j] = (qa + qb + qc + _TWO * (qab + qac + qbc)) / (_THREE * _THREE)
+        for c in range(3):
+            for j in range(m):
+                g[c, j] = _ZERO
+        for p in range(6):
+            o, zp, sg, low = offset[p], z[p], sigma[p], clearance[p]
+            oo, row = o * o, g[p % 3]
+            for j in range(m):
+                la = math.sqrt(max(aa[j] - _TWO * o * na[j] + oo, _ZERO))
+                lb = math.sqrt(max(bb[j] - _TWO * o * nb[j] + oo, _ZERO))
+                lc = math.sqrt(max(cc[j] - _TWO * o * nc[j] + oo, _ZERO))
+                num = det[j] - o * dN[j]
+                den = (la * lb * lc + (ab[j] - o * (na[j] + nb[j]) + oo) * lc
+                       + (ac[j] - o * (na[j] + nc[j]) + oo) * lb + (bc[j] - o * (nb[j] + nc[j]) + oo) * la)
+                height = abs(num) * inv_m[j]
+                h = height if height > low else low
+                h = height if height != height else h
+                u = sg * math.sqrt(max(gg[j] - _TWO * o * gn[j] + oo, _ZERO))
+                mantissa[j], bits[j] = _exp_parts(u)
+                row[j] += zp * _TWO * _half_angle(abs(num), den) / h * (_ONE + u) * (mantissa[j] * two[j])
+        for j in range(m):
+            i = src[j]
+            if compare:
+                worst = _ZERO
+                for c in range(3):
+                    then, now = ref[0, c, i], g[c, j]
+                    change = abs(now - then) / then
+                    worst = max(worst, change) if then > _ZERO and change < np.inf else np.float32(np.inf)
+                out[0, i] = worst
+                if follow and worst < np.inf:
+                    for c in range(3):
+                        coef[c, i] = ref[1, c, i] * (g[c, j] / ref[0, c, i])
+            else:
+                for c in range(3):
+                    out[c, i] = g[c, j]
+
+
 # fmt: off
 @_jit
 def form_factor(triangles, tri_index, points, point_index, normals, offset, z, sigma, scale, tol, clearance,
@@ -2018,11 +2140,13 @@ def merge_count(recv, bounds, dead, n, start):
 
 
 @_jit
-def merge_write(recv, emit, epoch, bounds, dead, cluster_coef, leaf_coef, n, start, out, out_cluster, out_leaf):
+def merge_write(recv, emit, epoch, bounds, dead, cluster_coef, leaf_coef, reference, n, start, out, out_cluster,
+                out_leaf, out_reference):
     """``links.concatenate``, second pass: write one part's live links where
     ``start`` (the running offsets of each run and receiver) says, into
-    ``out`` (3, k) (receiver, emitter, epoch) and the coefficients."""
-    kc = bounds[2]
+    ``out`` (3, k) (receiver, emitter, epoch), the coefficients and the near
+    links' references."""
+    kc, near = bounds[2], out.shape[1] - out_reference.shape[2]
     for run in range(5):
         for i in range(bounds[run], bounds[run + 1]):
             if dead[i]:
@@ -2039,6 +2163,10 @@ def merge_write(recv, emit, epoch, bounds, dead, cluster_coef, leaf_coef, n, sta
                 k = at - out_cluster.shape[2]
                 for c in range(3):
                     out_leaf[c, k] = leaf_coef[c, i - kc]
+                if run == 4:
+                    for q in range(2):
+                        for c in range(3):
+                            out_reference[q, c, at - near] = reference[q, c, i - bounds[4]]
 
 
 @_jit

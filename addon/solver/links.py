@@ -21,6 +21,7 @@ from .arena import FRESH
 from .cubature import TRIANGLE_BARY, TRIANGLE_W
 from .dipole import POLE_CLEARANCE, pole_offsets, pole_term
 from .form_factor import (
+    _DEGENERATE,
     compiled_form_factor,
     compiled_form_factor_samples,
     form_factor,
@@ -30,6 +31,11 @@ from .form_factor import (
 
 # Links per block in coefficient computations.
 _BLOCK = 8192
+# How closely a near link's estimate must read its coefficient for the
+# coefficient to follow it (``near_reference``): where it did within 1%,
+# its change tracked the coefficient's within half of it (balls of 8K and
+# 32K triangles, marble, skin1 and ketchup, a smooth deformation of 4%).
+NEAR_FIT = 0.01
 
 
 def _for_blocks(fn, n, size):
@@ -143,6 +149,11 @@ class Links:
     epoch : (k,) uint8
         Row of the ``History`` whose geometry each coefficient was computed
         at (incremental mode).
+    reference : (2, 3, k - bounds[4]) float32 or None
+        Each near link's ``near_estimate`` and its coefficient at the
+        geometry the coefficient was computed at (incremental mode; None in
+        the others): its staleness is the estimate's change since, and until
+        it is recomputed its coefficient follows the estimate.
     badness, separation : (k,) float32
         For a far link with the centroid rule, at its epoch's geometry: an
         upper bound on its badness (``link_badness(..., bounds=True)``; inf
@@ -160,6 +171,7 @@ class Links:
     by_receiver: bool = True
     dead: np.ndarray = None
     epoch: np.ndarray = None
+    reference: np.ndarray = None
     badness: np.ndarray = None
     separation: np.ndarray = None
 
@@ -197,7 +209,7 @@ class Links:
     @property
     def nbytes(self):
         arrays = (self.recv, self.emit, self.cluster_coef, self.leaf_coef, self.dead, self.epoch)
-        return sum(a.nbytes for a in (*arrays, self.badness, self.separation) if a is not None)
+        return sum(a.nbytes for a in (*arrays, self.reference, self.badness, self.separation) if a is not None)
 
 
 def arrange(n_leaves, far, cubature, near, by_receiver):
@@ -252,11 +264,12 @@ def concatenate(parts):
         out = np.empty((3, k), dtype=NODE_DTYPE)
         cluster = np.empty((7, 3, kc), dtype=COEF_DTYPE)
         leaf = np.empty((3, k - kc), dtype=COEF_DTYPE)
+        reference = np.empty((2, 3, k - int(bounds[4])), dtype=np.float32)
         for p in parts:
-            args = (p.recv, p.emit, p.epoch, p.bounds, p.dead, p.cluster_coef, p.leaf_coef)
-            compiled.merge_write(*args, n, start, out, cluster, leaf)
+            args = (p.recv, p.emit, p.epoch, p.bounds, p.dead, p.cluster_coef, p.leaf_coef, _references(p))
+            compiled.merge_write(*args, n, start, out, cluster, leaf, reference)
         recv, emit, epoch = out[0], out[1], out[2].astype(np.uint8)
-        return Links(recv, emit, bounds, cluster, leaf, by_receiver=True, epoch=epoch)
+        return Links(recv, emit, bounds, cluster, leaf, by_receiver=True, epoch=epoch, reference=reference)
     run = np.concatenate([p.kind for p in parts])
     recv = np.concatenate([p.recv for p in parts])
     live = np.flatnonzero(~np.concatenate([p.dead for p in parts]))
@@ -274,6 +287,16 @@ def concatenate(parts):
     k_c = int(bounds[2])
     cluster = np.concatenate([p.cluster_coef for p in parts], axis=-1)
     leaf = np.concatenate([p.leaf_coef for p in parts], axis=-1)
+    # Each near link's column in the references side by side.
+    b4 = [int(p.bounds[4]) for p in parts]
+    at_n = np.cumsum([0] + [p.recv.shape[0] - b for p, b in zip(parts, b4, strict=True)])
+    near = np.concatenate(
+        [
+            np.r_[np.zeros(b, np.int64), np.arange(p.recv.shape[0] - b) + at_n[i]]
+            for i, (p, b) in enumerate(zip(parts, b4, strict=True))
+        ]
+    )
+    reference = np.concatenate([_references(p) for p in parts], axis=-1)
     return Links(
         recv[order],
         np.concatenate([p.emit for p in parts])[order],
@@ -282,7 +305,16 @@ def concatenate(parts):
         np.ascontiguousarray(leaf[:, column[order[k_c:]]]),
         by_receiver=True,
         epoch=np.concatenate([p.epoch for p in parts])[order],
+        reference=np.ascontiguousarray(reference[:, :, near[order[int(bounds[4]) :]]]),
     )
+
+
+def _references(links):
+    """``links.reference``, or zeros (every near link recomputed at the next
+    move) where it has none (no near links, or links made in another mode)."""
+    if links.reference is not None:
+        return links.reference
+    return np.zeros((2, 3, links.recv.shape[0] - int(links.bounds[4])), np.float32)
 
 
 def refine(tree, geom, material, oracle, start=None, consume=None, arena=FRESH):
@@ -887,6 +919,98 @@ def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None
 
     _for_blocks(block, r.shape[0], _BLOCK // 2)
     return out
+
+
+def near_estimate(geom, tri, r, e, material, moved=None, reference=None, coef=None):
+    """A near link's coefficient estimated cheaply enough to tell how much it
+    changed (its staleness): per channel (3, k) float32; or, with its
+    ``reference`` (2, 3, k) (``Links.reference``), the largest relative
+    change (k,) of the estimate from it over the channels (inf where not
+    finite, or where the estimate or the reference is not positive; zero
+    where ``moved`` (L,) bool is given and neither end is in it), and into
+    ``coef`` (3, k), where the change is finite, the reference's coefficient
+    times the estimate's ratio to its own. Links r, e (k,) of leaves (dead
+    ones must not be given a ``coef``); ``tri`` (L, 9) float32: the leaf
+    triangles' corners (mm, tree order).
+
+    A degenerate emitter (``form_factor``'s test) or a receiver without a
+    normal has no estimate (NaN, so its change reads inf).
+
+    Per pole, the solid angle of the emitter's triangle from the pole over
+    the pole's height above its plane (``I_{-3}`` of the series form,
+    ``form_factor``: the integral of ``z / s^3``), times the kernel's decay
+    ``(1 + u) e^(-u)`` at the distance to the triangle's centroid. On the
+    32K wobble's 376K near links it reads their exact coefficients within
+    0.9% (0.1-0.4% at the median), and their change from one frame to the
+    next within 4e-4 of it (the change 0.36% at the median); over seven
+    frames within 1.3e-3 of a 2% change (docs/design.md, Modes)."""
+    offset, z, sigma = (a.astype(np.float32) for a in pole_offsets(material))
+    clearance = np.float32(POLE_CLEARANCE) * z
+    k = r.shape[0]
+    moved = np.zeros(0, bool) if moved is None else moved
+    compare = reference is not None
+    if compiled.ENABLED:
+        out = np.empty((1 if compare else 3, k), np.float32)
+        ref = reference if compare else np.zeros((2, 3, 0), np.float32)
+        into = np.zeros((3, 0), np.float32) if coef is None else coef
+        args = (tri, *geom.far_table(), r, e, moved, offset, z, sigma, clearance, np.float32(_DEGENERATE), ref, into)
+        compiled.parallel_map(lambda lo, hi: compiled.near_estimate(*args, lo, hi, out), k, compiled.CHUNK // 4)
+        return out[0] if compare else out
+    corner = np.take(tri, e, axis=0).astype(np.float64).T
+    x, N = np.take(geom.centroid, r, axis=0).T, np.take(geom.normal, r, axis=0).T
+    u = [[corner[3 * j + i] - x[i] for i in range(3)] for j in range(3)]
+    edges = [[u[(j + 1) % 3][i] - u[j][i] for i in range(3)] for j in range(3)]
+    plane = _cross_rows(edges[0], [-c for c in edges[2]])
+    area2 = _dot(plane, plane) ** 0.5
+    longest = np.max([_dot(w, w) for w in edges], axis=0)
+    flat = ~(area2 > _DEGENERATE * longest) | ~(_dot(N, N) > 0)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv_m = np.where(flat, np.nan, 1.0 / area2)
+        centroid = [(u[0][i] + u[1][i] + u[2][i]) / 3.0 for i in range(3)]
+        G = np.zeros((3, k))
+        for p in range(6):
+            w = [[u[j][i] - offset[p] * N[i] for i in range(3)] for j in range(3)]
+            length = [_dot(v, v) ** 0.5 for v in w]
+            num = _dot(w[0], _cross_rows(w[1], w[2]))
+            den = (length[0] * length[1] * length[2] + _dot(w[0], w[1]) * length[2] + _dot(w[0], w[2]) * length[1]
+                   + _dot(w[1], w[2]) * length[0])  # fmt: skip
+            h = np.maximum(np.abs(num) * inv_m, clearance[p])  # NaN stays NaN
+            c = [centroid[i] - offset[p] * N[i] for i in range(3)]
+            t = sigma[p] * _dot(c, c) ** 0.5
+            G[p % 3] += z[p] * 2.0 * np.arctan2(np.abs(num), den) / h * (1.0 + t) * np.exp(-t)
+        if not compare:
+            return G.astype(np.float32)
+        then = reference[0].astype(np.float64)
+        change = np.abs(G - then) / then
+        bad = ~((then > 0) & np.isfinite(change))
+        out = np.max(np.where(bad, np.inf, change), axis=0, initial=0.0)
+        follow = np.isfinite(out) if moved.size == 0 else np.isfinite(out) & (moved[r] | moved[e])
+        if coef is not None:
+            coef[:, follow] = (reference[1][:, follow] * (G[:, follow] / then[:, follow])).astype(coef.dtype)
+    if moved.size:
+        out[~(moved[r] | moved[e])] = 0.0
+    return out
+
+
+def near_reference(geom, tri, r, e, coef, material):
+    """``Links.reference`` (2, 3, k) float32 of near links r, e (k,) whose
+    coefficients ``coef`` (3, k) were just computed: their estimates
+    (``near_estimate``) and those coefficients. An estimate that reads its
+    coefficient less closely than ``NEAR_FIT`` in any channel is zero (the
+    link is recomputed at every move): its change then tracks the
+    coefficient's poorly (where the kernel decays much across the triangle:
+    large triangles, or skin's short diffusion length)."""
+    estimate = near_estimate(geom, tri, r, e, material)
+    scale = (material.alpha_prime / (4.0 * np.pi)).astype(np.float32)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fit = np.all(np.abs(estimate * scale - coef) <= NEAR_FIT * coef, axis=0)
+    estimate[:, ~fit] = 0.0
+    return np.stack([estimate, coef.astype(np.float32, copy=False)])
+
+
+def _cross_rows(a, b):
+    """Cross product of three components (lists of (k,) arrays)."""
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
 def _unit(n):

@@ -228,7 +228,7 @@ class SubsurfaceSolver:
         self._leaf_vertices_mm = vmm
         self._triangles_mm = np.take(vmm, self._leaf_faces, axis=0)
         self.geom = node_geometry(self.tree, self._triangles_mm)
-        self._corner_planes = None
+        self._corner_planes = self._corner_table = None
         self._leaf_normal = lk._unit(self.geom.normal[: self.tree.n_leaves])
 
     def update_geometry(self, vertices):
@@ -256,10 +256,11 @@ class SubsurfaceSolver:
 
     # -- links -----------------------------------------------------------------
 
-    def _coefficients(self, links, redo=None):
+    def _coefficients(self, links, redo=None, near=None):
         """Fill in the coefficients of ``links``' live links (all, or those
-        of the sorted indices ``redo``); returns the seconds spent on far and
-        on near links."""
+        of the sorted indices ``redo``; or, with ``near``, all far links and
+        the near links of those sorted indices); returns the seconds spent on
+        far and on near links."""
         seconds = [0.0, 0.0]
         kc = int(links.bounds[2])
         cuts = None if redo is None else np.searchsorted(redo, links.bounds)
@@ -271,8 +272,12 @@ class SubsurfaceSolver:
             # again (by the far kernels, or after); the others' through
             # their indices (the far kernels' in place).
             n_dead = np.count_nonzero(links.dead[lo:hi])
-            whole = redo is None or cuts[run + 1] - cuts[run] == hi - lo - n_dead
-            idx = slice(lo, hi) if whole else redo[cuts[run] : cuts[run + 1]]
+            if run == 4 and near is not None:
+                whole = near.size == hi - lo - n_dead
+                idx = slice(lo, hi) if whole else near
+            else:
+                whole = redo is None or cuts[run + 1] - cuts[run] == hi - lo - n_dead
+                idx = slice(lo, hi) if whole else redo[cuts[run] : cuts[run + 1]]
             if (hi - lo if whole else idx.size) == 0:
                 continue
             t = time.perf_counter()
@@ -291,6 +296,14 @@ class SubsurfaceSolver:
                     compiled.scatter(store, idx - shift, out)
                 elif n_dead:
                     links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
+                if self.mode == "incremental":
+                    reference = lk.near_reference(self.geom, self._corner_rows(), r, e, out[0], self.material)
+                    if links.reference is None:
+                        links.reference = np.zeros((2, 3, hi - lo), np.float32)
+                    if whole:
+                        links.reference[:] = reference
+                    else:
+                        compiled.scatter(links.reference, idx - lo, reference)
             else:
                 args = (self.tree, self.geom, self._triangles_mm)
                 flags = (run in (1, 3), self.material, run < 2)
@@ -308,7 +321,9 @@ class SubsurfaceSolver:
         slice) of ``links`` get new coefficients, or that links to the
         receivers ``killed`` die."""
         if redo is not None:
-            self._touched[id(links)] = redo
+            before = self._touched.get(id(links), [])
+            whole = isinstance(before, slice) or isinstance(redo, slice)
+            self._touched[id(links)] = slice(None) if whole else [*before, redo]
         if killed is not None:
             self._killed.append(killed)
 
@@ -436,17 +451,21 @@ class SubsurfaceSolver:
         return self._relink_scored(parts, stale, E_node, score)
 
     def _relink_scored(self, parts, stale, E_node, score=None):
-        """``_relink`` once it is known which links of ``parts`` are
+        """``_relink`` once it is known which far links of ``parts`` are
         ``stale`` (k,) bool (live links only), or, with an update budget,
-        their staleness ``score`` (k,); with neither, every live link is
-        stale. Keeps the scores when links are left deferred, for the solves
-        that settle them (no motion in between: same scores)."""
+        their staleness ``score`` (k,); with neither, every live far link is
+        stale. Near links are judged here, after a move, by their estimates
+        (``_near_staleness``). Keeps the scores when links are left deferred,
+        for the solves that settle them (no motion in between: same
+        scores)."""
         history = self._history
         limit = self._stale_limit
         everything = stale is None and score is None
         if everything:
             stale = [~p.dead for p in parts]
-        elif stale is None:
+        if self._moved:
+            self._near_staleness(parts, stale if score is None else score, everything)
+        if stale is None:
             stale = [_stale(p.dead, sc, limit) for p, sc in zip(parts, score, strict=True)]
         n_stale = sum(int(np.count_nonzero(m)) for m in stale)
         # Without a budget every stale link is recomputed, deferred ones included.
@@ -474,6 +493,46 @@ class SubsurfaceSolver:
             self._scores = {id(p): (p, sc) for p, sc in zip(parts, score, strict=True)}
             self._scores.update({id(p): (p, np.zeros(p.recv.shape[0])) for p in kept if id(p) not in self._scores})
         return kept
+
+    def _near_staleness(self, parts, found, everything):
+        """Write the near links' staleness into ``found`` (per part, stale
+        (k,) bool, or with an update budget scores (k,)): their estimates'
+        change since their coefficients were computed
+        (``links.near_estimate`` against ``Links.reference``). Until it
+        is recomputed, a near link's coefficient follows its estimate (the
+        coefficient then times the estimate's ratio to its value then),
+        which leaves it within a small part of that change. Without a
+        budget, after a solve that left no stale link, only links with an
+        end moved since it are estimated (unless ``everything`` moved)."""
+        history, limit = self._history, self._stale_limit
+        moved = None
+        if not everything:
+            last = history.corners[:, history.rows - 1]
+            moved = np.any(self._corners() != last, axis=0)
+        # With a budget, links left stale by the last solve are estimated too.
+        estimated = None if self.update_budget is not None else moved
+        for p, x in zip(parts, found, strict=True):
+            b, kc = int(p.bounds[4]), int(p.bounds[2])
+            if b == p.recv.shape[0]:
+                continue
+            if p.reference is None:
+                # Links made in another mode: recomputed.
+                x[b:] = ~p.dead[b:] if x.dtype == bool else 1.0
+                continue
+            r, e = p.recv[b:], p.emit[b:]
+            coef = p.leaf_coef[:, b - kc :]
+            change = lk.near_estimate(self.geom, self._corner_rows(), r, e, self.material, estimated, p.reference, coef)
+            dead = p.dead[b:]
+            if dead.any():
+                coef[:, dead] = 0.0
+            # Only the coefficients of links with an end moved change.
+            self._touch(p, redo=slice(None) if moved is None else b + compiled.flatnonzero(moved[r] | moved[e]))
+            if x.dtype == bool:
+                x[b:] = ~dead & (change > limit)
+            else:
+                # A change it cannot tell (inf) ranks as one of 100%, so that
+                # a budget's priorities (score times share) stay finite.
+                x[b:] = np.minimum(change, 1.0)
 
     @property
     def _stale_limit(self):
@@ -509,18 +568,22 @@ class SubsurfaceSolver:
         (``links.link_staleness``; ``motion``: ``History.motion``, its
         ``links.motion_reach`` and optionally the bodies of ``_bodies``,
         in which case the number of links their bound decided is appended
-        to the list ``decided``); with ``mask`` (all links), the stale live
-        links (k,) bool instead. Exact scores only with an update budget,
-        which ranks by them."""
-        at = slice(None) if idx is None else idx
+        to the list ``decided``); with ``mask``, the stale live links (k,)
+        bool instead. Exact scores only with an update budget, which ranks by
+        them. Of all links, the far ones only: the near links' entries are
+        zero, for ``_near_staleness``."""
+        b = int(links.bounds[4])
+        at = slice(0, b) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
         args = (self.geom, self._corners(), self._history, *motion[:2], r, e, epoch, idx, links.bounds)
         bodies = motion[2] if len(motion) > 2 else None
         exact = self.update_budget is not None
-        dead = links.dead if mask else None
+        dead = links.dead[:b] if mask else None
         score, n = lk.link_staleness(*args, self.material, limit, bodies, exact, dead)
         if decided is not None:
             decided.append(n)
+        if idx is None:
+            score = np.concatenate([score, np.zeros(links.recv.shape[0] - b, score.dtype)])
         return score
 
     def _bodies(self, parts):
@@ -551,9 +614,16 @@ class SubsurfaceSolver:
         """The leaf triangles' corners (9, L) float32, mm, in tree order (as
         ``links.History`` keeps them), made once per geometry."""
         if self._corner_planes is None:
-            corners = np.take(self._triangles_mm, self.tree.order, axis=0).reshape(-1, 9).T
-            self._corner_planes = np.ascontiguousarray(corners, dtype=np.float32)
+            self._corner_planes = np.ascontiguousarray(self._corner_rows().T)
         return self._corner_planes
+
+    def _corner_rows(self):
+        """``_corners`` as (L, 9) rows: a leaf's corners together, for
+        ``links.near_estimate``."""
+        if self._corner_table is None:
+            rows = np.take(self._triangles_mm, self.tree.order, axis=0).reshape(-1, 9)
+            self._corner_table = rows.astype(np.float32)
+        return self._corner_table
 
     def _relink_stale(self, parts, stale, now, proof=False):
         """Re-test the stale links only (at most ``update_budget`` of them,
@@ -646,15 +716,24 @@ class SubsurfaceSolver:
         seconds = [0.0, 0.0]
         recomputed = new.count
         for p, redo, todo in zip(parts, stale, todos, strict=True):
-            n_redo = int(np.count_nonzero(redo)) if todo is None else todo.size
-            # Every live link (a whole-mesh deformation) at once, without
-            # their indices; dead links' epochs count for nothing.
-            if n_redo == p.count:
-                todo = None
-            elif todo is None:
-                todo = compiled.flatnonzero(redo)
-            seconds = np.add(seconds, self._coefficients(p, todo))
-            p.epoch[slice(None) if todo is None else todo] = now
+            b = int(p.bounds[4])
+            if proof:
+                # Every live far link (a whole-mesh deformation) at once,
+                # without their indices, and the stale near ones.
+                near = b + compiled.flatnonzero(redo[b:])
+                n_redo = p.count - (p.recv.shape[0] - b - int(np.count_nonzero(p.dead[b:]))) + near.size
+                seconds = np.add(seconds, self._coefficients(p, near=near))
+            else:
+                n_redo = int(np.count_nonzero(redo)) if todo is None else todo.size
+                if n_redo == p.count:
+                    todo = None
+                elif todo is None:
+                    todo = compiled.flatnonzero(redo)
+                seconds = np.add(seconds, self._coefficients(p, todo))
+            # Dead links' epochs count for nothing, and near links are judged
+            # against their references (``_near_staleness``), not their epochs.
+            p.epoch[slice(None) if proof or todo is None else todo] = now
+            p.epoch[b:] = now
             recomputed += n_redo
         seconds = np.add(seconds, self._coefficients(new))
         kept = [p for p in [*parts, new] if p.count]
@@ -847,7 +926,7 @@ class SubsurfaceSolver:
         ordered = parts[:n_sorted]
         touched = [self._touched.get(id(p)) for p in ordered]
         n_touched = sum(k.size for k in self._killed) + sum(
-            p.count if isinstance(redo, slice) else redo.size
+            p.count if isinstance(redo, slice) else sum(i.size for i in redo)
             for p, redo in zip(ordered, touched, strict=True)
             if redo is not None
         )
@@ -875,10 +954,8 @@ class SubsurfaceSolver:
                 if not was or isinstance(redo, slice):
                     dirty[p.recv] = True
                     continue
-                if redo is not None:
-                    compiled.parallel_map(
-                        lambda lo, hi, p=p, redo=redo: compiled.mark(p.recv, redo, dirty, lo, hi), redo.size
-                    )
+                for i in redo or ():
+                    compiled.parallel_map(lambda lo, hi, p=p, i=i: compiled.mark(p.recv, i, dirty, lo, hi), i.size)
                 self._dirty_runs(p, changed, dirty)
             if np.count_nonzero(dirty) > _DIRTY_SHARE * dirty.size:
                 dirty = None

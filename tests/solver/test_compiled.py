@@ -407,13 +407,56 @@ def test_concatenate_matches(monkeypatch):
     parts = s._links
     assert len(parts) > 2 and any(p.dead.any() for p in parts) and max(int(p.epoch.max()) for p in parts) > 0
     a, b = both(monkeypatch, lk.concatenate, parts)
-    for name in ("recv", "emit", "bounds", "epoch", "cluster_coef", "leaf_coef"):
+    for name in ("recv", "emit", "bounds", "epoch", "cluster_coef", "leaf_coef", "reference"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     assert a.count == sum(p.count for p in parts) and not a.dead.any()
+    # Each near link's reference goes with it.
+    before = {}
+    for p in parts:
+        b4 = int(p.bounds[4])
+        for j in np.flatnonzero(~p.dead[b4:]):
+            before[(int(p.recv[b4 + j]), int(p.emit[b4 + j]))] = p.reference[:, :, j]
+    b4 = int(a.bounds[4])
+    assert len(before) == a.recv.shape[0] - b4 > 0
+    for j in range(0, a.recv.shape[0] - b4, 97):
+        np.testing.assert_array_equal(a.reference[:, :, j], before[(int(a.recv[b4 + j]), int(a.emit[b4 + j]))])
     for run in range(len(lk.RUNS)):
         r = a.recv[a.bounds[run] : a.bounds[run + 1]]
         assert np.all(np.diff(r) >= 0)
     np.testing.assert_allclose(s._evaluate([a], pull_up(s.tree, s.geom, E), E), B, rtol=1e-5)
+
+
+def test_near_estimate_matches(monkeypatch):
+    """A wobbled incremental solve's near links: their estimates, their
+    change from their references (inf where a reference is zero) and the
+    coefficients that follow them, compiled and in numpy (single against
+    double precision, and the compiled code's own exponential and arc
+    tangent)."""
+    from .test_subsurface import _wobbled
+
+    v, f = ball(4)
+    s = SubsurfaceSolver(v, f, MARBLE, mode="incremental")
+    s.face_radiosity(sun(v, f))
+    s.update_geometry(_wobbled(v, 2))
+    p = s._links[0]
+    b = int(p.bounds[4])
+    r, e, rows = p.recv[b:], p.emit[b:], s._corner_rows()
+    reference = p.reference.copy()
+    assert 0 < np.count_nonzero(reference[0, 0] == 0) < r.size
+    moved = np.zeros(s.tree.n_leaves, bool)
+    moved[::3] = True
+
+    def run():
+        coef = np.zeros((3, r.size), np.float32)
+        estimate = lk.near_estimate(s.geom, rows, r, e, MARBLE)
+        return estimate, lk.near_estimate(s.geom, rows, r, e, MARBLE, moved, reference, coef), coef
+
+    (g1, c1, f1), (g2, c2, f2) = both(monkeypatch, run)
+    np.testing.assert_allclose(g1, g2, rtol=5e-5)
+    assert np.array_equal(np.isinf(c1), np.isinf(c2)) and np.array_equal(c1 == 0, c2 == 0)
+    finite = np.isfinite(c1)
+    np.testing.assert_allclose(c1[finite], c2[finite], rtol=1e-3, atol=2e-6)
+    np.testing.assert_allclose(f1, f2, rtol=1e-4, atol=1e-12)
 
 
 def test_budget_priority_matches(monkeypatch):
@@ -598,13 +641,16 @@ def _bent_ball():
 
 def test_staleness_matches(monkeypatch):
     """The incremental mode's staleness scores after a pose (single
-    precision components in both)."""
+    precision components in both): of the far links (the near ones' are
+    zero, for their estimates), and of some links, near ones among them."""
     s, links, motion = _bent_ball()
     limit = 0.01
     a, b = both(monkeypatch, lambda: s._staleness(links, motion, limit))
-    assert 0 < np.count_nonzero(a > limit) < a.size
+    near = int(links.bounds[4])
+    assert 0 < np.count_nonzero(a > limit) < near < a.size
+    assert not a[near:].any() and not b[near:].any()
     np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
-    some = np.arange(0, a.size, 7)
+    some = np.arange(0, near, 7)
     c, d = both(monkeypatch, lambda: s._staleness(links, motion, limit, some))
     np.testing.assert_allclose(c, a[some], rtol=1e-12)
     np.testing.assert_allclose(d, b[some], rtol=1e-12)

@@ -226,3 +226,88 @@ def test_turned_gradients_follow_a_rotation_and_refuse_an_undefined_frame(monkey
         np.testing.assert_allclose(links.cluster_coef[block, :, 0], R @ coef[block, :, 0], atol=1e-6)
     np.testing.assert_array_equal(links.cluster_coef[0], coef[0])
     np.testing.assert_array_equal(links.cluster_coef[:, :, 1:], coef[:, :, 1:])
+
+
+def _near_pairs(v, f, m):
+    """A ball's near links (receivers, emitters) and its tree."""
+    tree = build_cluster_tree(v, f)
+    g = node_geometry(tree, v[f])
+    _, _, near, _ = lk.refine(tree, g, m, lk.Oracle.from_tolerance(0.1))
+    return tree, near[:, 0], near[:, 1]
+
+
+def _exact_and_estimate(tree, v, f, r, e, m):
+    """Near coefficients (3, k) converged (form-factor tolerance 1e-6), their
+    estimates (``near_estimate``) and what it reads, at vertices ``v``."""
+    tri = v[f]
+    g = node_geometry(tree, tri)
+    rows = np.take(tri, tree.order, axis=0).reshape(-1, 9).astype(np.float32)
+    exact = lk.near_coefficients(tree, tri, g, r, e, m, 1e-6)
+    return exact, lk.near_estimate(g, rows, r, e, m), (g, rows)
+
+
+@pytest.mark.parametrize("preset", ["marble", "skin1"])
+def test_near_estimate_follows_the_form_factor(preset):
+    """Where a near link's estimate reads its coefficient within
+    ``NEAR_FIT`` (``near_reference``), it tracks the coefficient's change
+    under a smooth deformation of every vertex (4% strain at most) within
+    half of it, so the coefficient then times the estimate's ratio stays
+    within the staleness limit of the converged form factor at the new
+    geometry while the change is within it (and within 2e-3 for marble,
+    where the coefficients moved by up to several percent)."""
+    v, f = ball(5)
+    m = Material.preset(preset)
+    tree, r, e = _near_pairs(v, f, m)
+    F0, G0, (g, rows) = _exact_and_estimate(tree, v, f, r, e, m)
+    reference = lk.near_reference(g, rows, r, e, F0.astype(np.float32), m)
+    fit = reference[0, 0] > 0
+    assert np.array_equal(reference[0][:, fit], G0[:, fit]) and np.all(reference[0][:, ~fit] == 0)
+    # Skin's diffusion length is short against these triangles: none follow.
+    assert fit.mean() > 0.1 if preset == "marble" else fit.mean() < 0.01
+    w = v + 0.5 * np.sin((v - v.mean(axis=0))[:, [1, 2, 0]] / 12.0 + 0.9)
+    F1, _, now = _exact_and_estimate(tree, w, f, r, e, m)
+    actual = np.max(np.abs(F1 - F0) / F0, axis=0)
+    assert np.percentile(actual, 90) > 0.01
+    coef = np.zeros((3, r.size), np.float32)
+    change = lk.near_estimate(*now, r, e, m, None, reference, coef)
+    assert np.all(np.isinf(change[~fit]))
+    assert np.all(np.abs(change[fit] - actual[fit]) <= 0.5 * actual[fit] + 2e-4)
+    followed = np.max(np.abs(coef[:, fit] - F1[:, fit]) / F1[:, fit], axis=0, initial=0.0)
+    kept = change[fit] <= 0.01
+    assert np.all(followed[kept] < 0.01)
+    if preset == "marble":
+        assert followed.max() < 2e-3 < actual[fit].max()
+    moved = np.zeros(tree.n_leaves, bool)
+    moved[r[:10]] = True
+    some = lk.near_estimate(*now, r, e, m, moved, reference)
+    assert np.all(some[~(moved[r] | moved[e])] == 0.0) and np.array_equal(some[:10], change[:10])
+
+
+def test_near_estimate_of_a_collapsed_emitter():
+    """A near link whose emitter collapsed (two corners on one point) reads a
+    change of 100% or more (it is recomputed; the form factor of a line is
+    zero); never NaN. The changes of links between other triangles stay
+    finite."""
+    v, f = ball(3)
+    m = Material.preset("marble")
+    tree, r, e = _near_pairs(v, f, m)
+    F0, G0, _ = _exact_and_estimate(tree, v, f, r, e, m)
+    w = v.copy()
+    leaf = int(e[0])
+    a, _, c = f[tree.order[leaf]]
+    w[c] = w[a]
+    F1, G1, now = _exact_and_estimate(tree, w, f, r, e, m)
+    coef = np.full((3, r.size), -1.0, np.float32)
+    change = lk.near_estimate(*now, r, e, m, None, np.stack([G0, F0]).astype(np.float32), coef)
+    # Every triangle with corners c and a collapsed, the one linked among them.
+    tri = w[f][tree.order]
+    collapsed = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) == 0.0
+    assert collapsed[leaf] and collapsed.sum() == 2
+    flat, either = collapsed[e], collapsed[r] | collapsed[e]
+    assert not np.isnan(change).any() and np.all(change[flat] > 0.99) and np.isfinite(change[~either]).all()
+    # No estimate (NaN, the coefficient left as it was), or one whose
+    # rounding (the compiled code's fused products) left it near zero.
+    none = np.isnan(G1[0])
+    assert np.all(np.isinf(change[flat & none])) and np.all(coef[:, flat & none] == -1.0)
+    assert np.all(np.abs(coef[:, flat & ~none]) <= 1e-5 * F0[:, flat & ~none])
+    assert np.all(F1[:, flat] <= 1e-5 * F0[:, flat])

@@ -4,6 +4,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
+import addon.solver.links as lk
 from addon.solver import MODES, Material, SubsurfaceSolver, brute_force_radiosity, compiled, subsurface
 from addon.solver.io_mesh import read_mesh
 from addon.solver.subsurface import _MAX_PARTS
@@ -254,7 +255,8 @@ def test_a_whole_mesh_deformation_retests_the_links_in_place(monkeypatch):
     for k in range(1, 5):
         s.update_geometry(_wobbled(v, k))
         B = s.face_radiosity(E)
-        assert s.stats["recomputed"] == s.stats["links"]
+        # Every far link; near links only where their estimates moved enough.
+        assert s.stats["far_links"] <= s.stats["recomputed"] <= s.stats["links"]
         assert s.stats["tested"] < 0.6 * full
         counts.append(s.stats["links"])
         assert np.max(np.abs(B - _same_tree(s, _wobbled(v, k), E)) / B) < 0.01
@@ -369,6 +371,7 @@ def test_incremental_keeps_links_within_a_part_that_moves_rigidly():
     E = sun(v, f)
     s = SubsurfaceSolver(v, f, m, mode="incremental")
     s.face_radiosity(E)
+    references = s._links[0].reference.copy()
     second = np.arange(len(v)) >= len(v) // 2
     c, a = np.array([24.0, 0.0, 0.0]), 0.4
     R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
@@ -385,9 +388,14 @@ def test_incremental_keeps_links_within_a_part_that_moves_rigidly():
     kept = ~links.dead & inside[links.recv] & inside[links.emit] & (links.kind >= 2)
     assert kept.sum() > 0.2 * links.count
     # Not linked again from scratch (half the mesh moved), and those links
-    # kept their first coefficients.
+    # kept their first coefficients: the far ones their epochs, the near ones
+    # their references (their estimates read the same but for rounding).
     assert s._history.rows == 2 and s.stats["recomputed"] < 0.5 * s.stats["links"]
-    assert np.all(links.epoch[kept] == 0)
+    b, kc = int(links.bounds[4]), int(links.bounds[2])
+    near = np.flatnonzero(kept[b:])
+    assert np.all(links.epoch[:b][kept[:b]] == 0) and near.size > 0.1 * kept.sum()
+    assert np.array_equal(links.reference[:, :, near], references[:, :, near])
+    np.testing.assert_allclose(links.leaf_coef[:, b - kc + near], references[1][:, near], rtol=1e-5)
     assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
 
 
@@ -672,3 +680,30 @@ def test_bad_irradiance_and_geometry_updates_raise():
         s.update_geometry(v[:-1])
     with pytest.raises(TypeError):
         s.set_material("marble")
+
+
+def test_near_links_follow_their_estimates_through_a_wobble():
+    """Under a wobble of the whole mesh, near links whose estimates changed
+    by less than the staleness limit keep their coefficients, scaled by the
+    estimate's ratio (``links.near_estimate``): every near coefficient stays
+    within 3e-3 of the converged form factor at the geometry of the moment,
+    where the kept ones, unscaled, would be off by more; and B stays that
+    of a from-scratch solve."""
+    v, f = ball(5)
+    E = sun(v, f)
+    s = SubsurfaceSolver(v, f, Material.preset("marble"), mode="incremental")
+    s.face_radiosity(E)
+    for k in range(1, 5):
+        w = _wobbled(v, k)
+        s.update_geometry(w)
+        B = s.face_radiosity(E)
+        p = max(s._links, key=lambda q: q.count)
+        b, kc = int(p.bounds[4]), int(p.bounds[2])
+        r, e = p.recv[b:], p.emit[b:]
+        exact = lk.near_coefficients(s.tree, s._triangles_mm, s.geom, r, e, s.material, 1e-6)
+        coef = p.leaf_coef[:, b - kc :]
+        kept = np.any(p.reference[1] != coef, axis=0)
+        assert 0.05 * r.size < np.count_nonzero(kept) < r.size
+        assert np.max(np.abs(coef - exact) / exact) < 3e-3
+        assert np.max(np.abs(p.reference[1][:, kept] - exact[:, kept]) / exact[:, kept]) > 3e-3
+        assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 2e-3
