@@ -1539,22 +1539,21 @@ def _half_angle(y, x):
 
 # fmt: off
 @_jit
-def near_estimate(tri, t64, t32, r, e, moved, offset, z, sigma, clearance, degenerate, ref, coef, lo, hi, out):
+def near_estimate(tri, t64, t32, r, e, offset, z, sigma, clearance, degenerate, ref, coef, scale, fit, lo, hi, out):
 # fmt: on
     """``links.near_estimate`` for the near links [lo, hi) of ``r``, ``e``
     (leaves; ``tri`` (L, 9) float32: their triangles' corners; ``t64``,
     ``t32``: ``NodeGeometry.far_table``, a receiver's centroid and normal in
-    one cache line): each channel's estimate into ``out[:, i]``, or,
-    with ``ref`` (2, 3, k) not empty, the largest relative change from its
-    estimates ``ref[0]`` over the channels into ``out[0, i]`` (inf where the
-    estimate or ``ref`` is not positive and finite, uncomputed where
-    ``ref[0]`` is not; zero, uncomputed, where ``moved`` (L,) is not empty
-    and neither end is in it), and, unless
-    ``coef`` (3, k) is empty, where the change is finite, ``ref[1]`` times
-    the estimate's ratio to ``ref[0]`` into ``coef[:, i]``. An emitter whose
-    doubled area is within ``degenerate`` times its longest edge squared,
-    or a receiver without a normal, has no estimate (NaN: its change reads
-    inf).
+    one cache line): each channel's estimate into ``out[:, i]``, zero
+    unless ``coef`` (3, k) is empty or times ``scale`` (3,) it reads
+    ``coef[:, i]`` within ``fit`` in every channel; or, with ``ref`` (2, 3,
+    k) not empty, the largest relative change from its estimates ``ref[0]``
+    over the channels into ``out[0, i]`` (inf where the estimate or
+    ``ref[0]`` is not positive and finite, uncomputed where ``ref[0]`` is
+    not), and where it is finite, ``ref[1]`` times the estimate's ratio to
+    ``ref[0]`` into ``coef[:, i]``. An emitter whose doubled area is within
+    ``degenerate`` times its longest edge squared, or a receiver without a
+    normal, has no estimate (NaN: its change reads inf).
 
     Per pole (``offset``, ``z``, ``sigma``, ``clearance`` (6,) float32), the
     Van Oosterom and Strackee solid angle of the emitter's triangle seen
@@ -1571,13 +1570,11 @@ def near_estimate(tri, t64, t32, r, e, moved, offset, z, sigma, clearance, degen
     mantissa, bits = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.int32)
     two = bits.view(np.float32)
     src = np.empty(_BLOCK, np.int64)
-    compare, some, follow = ref.shape[2] > 0, moved.shape[0] > 0, coef.shape[1] > 0
+    compare, with_coef = ref.shape[2] > 0, coef.shape[1] > 0
     for start in range(lo, hi, _BLOCK):
         m = 0
         for i in range(start, min(start + _BLOCK, hi)):
-            if some and not (moved[r[i]] or moved[e[i]]):
-                out[0, i] = _ZERO
-            elif compare and not (ref[0, 0, i] > _ZERO and ref[0, 1, i] > _ZERO and ref[0, 2, i] > _ZERO):
+            if compare and not (ref[0, 0, i] > _ZERO and ref[0, 1, i] > _ZERO and ref[0, 2, i] > _ZERO):
                 out[0, i] = np.float32(np.inf)
             else:
                 src[m] = i
@@ -1631,12 +1628,16 @@ def near_estimate(tri, t64, t32, r, e, moved, offset, z, sigma, clearance, degen
                     change = abs(now - then) / then
                     worst = max(worst, change) if then > _ZERO and change < np.inf else np.float32(np.inf)
                 out[0, i] = worst
-                if follow and worst < np.inf:
+                if with_coef and worst < np.inf:
                     for c in range(3):
                         coef[c, i] = ref[1, c, i] * (g[c, j] / ref[0, c, i])
             else:
+                close = True
+                if with_coef:
+                    for c in range(3):
+                        close = close and abs(g[c, j] * scale[c] - coef[c, i]) <= fit * coef[c, i]
                 for c in range(3):
-                    out[c, i] = g[c, j]
+                    out[c, i] = g[c, j] if close else _ZERO
 
 
 # fmt: off

@@ -921,15 +921,16 @@ def near_coefficients(tree, triangles, geom, r, e, material, tolerance, out=None
     return out
 
 
-def near_estimate(geom, tri, r, e, material, moved=None, reference=None, coef=None):
+def near_estimate(geom, tri, r, e, material, reference=None, coef=None, fit=None):
     """A near link's coefficient estimated cheaply enough to tell how much it
-    changed (its staleness): per channel (3, k) float32; or, with its
-    ``reference`` (2, 3, k) (``Links.reference``), the largest relative
-    change (k,) of the estimate from it over the channels (inf where not
-    finite, or where the estimate or the reference is not positive; zero
-    where ``moved`` (L,) bool is given and neither end is in it), and into
-    ``coef`` (3, k), where the change is finite, the reference's coefficient
-    times the estimate's ratio to its own. Links r, e (k,) of leaves (dead
+    changed (its staleness): per channel (3, k) float32 (with ``coef`` (3,
+    k) and ``fit``, zero where the estimate does not read ``coef`` within
+    ``fit`` in every channel); or, with its ``reference`` (2, 3, k)
+    (``Links.reference``), the largest relative change (k,) of the estimate
+    from it over the channels (inf where not finite, or where the estimate
+    or the reference is not positive), and into ``coef`` (3, k), where the
+    change is finite, the reference's coefficient times the estimate's
+    ratio to its own. Links r, e (k,) of leaves (dead
     ones must not be given a ``coef``); ``tri`` (L, 9) float32: the leaf
     triangles' corners (mm, tree order).
 
@@ -947,13 +948,14 @@ def near_estimate(geom, tri, r, e, material, moved=None, reference=None, coef=No
     offset, z, sigma = (a.astype(np.float32) for a in pole_offsets(material))
     clearance = np.float32(POLE_CLEARANCE) * z
     k = r.shape[0]
-    moved = np.zeros(0, bool) if moved is None else moved
     compare = reference is not None
+    scale = (material.alpha_prime / (4.0 * np.pi)).astype(np.float32)
     if compiled.ENABLED:
         out = np.empty((1 if compare else 3, k), np.float32)
         ref = reference if compare else np.zeros((2, 3, 0), np.float32)
         into = np.zeros((3, 0), np.float32) if coef is None else coef
-        args = (tri, *geom.far_table(), r, e, moved, offset, z, sigma, clearance, np.float32(_DEGENERATE), ref, into)
+        flags = (np.float32(_DEGENERATE), ref, into, scale, np.float32(0.0 if fit is None else fit))
+        args = (tri, *geom.far_table(), r, e, offset, z, sigma, clearance, *flags)
         compiled.parallel_map(lambda lo, hi: compiled.near_estimate(*args, lo, hi, out), k, compiled.CHUNK // 4)
         return out[0] if compare else out
     corner = np.take(tri, e, axis=0).astype(np.float64).T
@@ -979,33 +981,29 @@ def near_estimate(geom, tri, r, e, material, moved=None, reference=None, coef=No
             t = sigma[p] * _dot(c, c) ** 0.5
             G[p % 3] += z[p] * 2.0 * np.arctan2(np.abs(num), den) / h * (1.0 + t) * np.exp(-t)
         if not compare:
+            if coef is not None:
+                G[:, ~np.all(np.abs(G * scale[:, None] - coef) <= fit * coef, axis=0)] = 0.0
             return G.astype(np.float32)
         then = reference[0].astype(np.float64)
         change = np.abs(G - then) / then
         bad = ~((then > 0) & np.isfinite(change))
         out = np.max(np.where(bad, np.inf, change), axis=0, initial=0.0)
-        follow = np.isfinite(out) if moved.size == 0 else np.isfinite(out) & (moved[r] | moved[e])
+        follow = np.isfinite(out)
         if coef is not None:
             coef[:, follow] = (reference[1][:, follow] * (G[:, follow] / then[:, follow])).astype(coef.dtype)
-    if moved.size:
-        out[~(moved[r] | moved[e])] = 0.0
     return out
 
 
 def near_reference(geom, tri, r, e, coef, material):
     """``Links.reference`` (2, 3, k) float32 of near links r, e (k,) whose
-    coefficients ``coef`` (3, k) were just computed: their estimates
-    (``near_estimate``) and those coefficients. An estimate that reads its
-    coefficient less closely than ``NEAR_FIT`` in any channel is zero (the
-    link is recomputed at every move): its change then tracks the
-    coefficient's poorly (where the kernel decays much across the triangle:
-    large triangles, or skin's short diffusion length)."""
-    estimate = near_estimate(geom, tri, r, e, material)
-    scale = (material.alpha_prime / (4.0 * np.pi)).astype(np.float32)[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        fit = np.all(np.abs(estimate * scale - coef) <= NEAR_FIT * coef, axis=0)
-    estimate[:, ~fit] = 0.0
-    return np.stack([estimate, coef.astype(np.float32, copy=False)])
+    coefficients ``coef`` (3, k) float32 were just computed: their
+    estimates (``near_estimate``) and those coefficients. An estimate that
+    reads its coefficient less closely than ``NEAR_FIT`` in any channel is
+    zero (the link is recomputed at every whole-mesh deformation): its
+    change then tracks the coefficient's poorly (where the kernel decays
+    much across the triangle: large triangles, or skin's short diffusion
+    length)."""
+    return np.stack([near_estimate(geom, tri, r, e, material, coef=coef, fit=NEAR_FIT), coef])
 
 
 def _cross_rows(a, b):

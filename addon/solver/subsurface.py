@@ -215,7 +215,7 @@ class SubsurfaceSolver:
         # For a partial gather (``_regather``): the last solve's sums, per
         # part (by id) the links recomputed since, and the killed links'
         # receivers.
-        self._kept, self._touched, self._killed = None, {}, []
+        self._kept, self._touched, self._killed, self._refreshed = None, {}, [], {}
         self._geometry()
 
     # -- geometry and material -------------------------------------------------
@@ -256,11 +256,14 @@ class SubsurfaceSolver:
 
     # -- links -----------------------------------------------------------------
 
-    def _coefficients(self, links, redo=None, near=None):
+    def _coefficients(self, links, redo=None, near=None, reference=True):
         """Fill in the coefficients of ``links``' live links (all, or those
         of the sorted indices ``redo``; or, with ``near``, all far links and
         the near links of those sorted indices); returns the seconds spent on
-        far and on near links."""
+        far and on near links. With ``reference`` (incremental mode), the
+        near links' references too (``links.near_reference``): a pose's
+        recomputed near links keep their older ones, a pair as valid, for
+        the next whole-mesh deformation."""
         seconds = [0.0, 0.0]
         kc = int(links.bounds[2])
         cuts = None if redo is None else np.searchsorted(redo, links.bounds)
@@ -296,14 +299,14 @@ class SubsurfaceSolver:
                     compiled.scatter(store, idx - shift, out)
                 elif n_dead:
                     links.kill(lo + np.flatnonzero(links.dead[lo:hi]))
-                if self.mode == "incremental":
-                    reference = lk.near_reference(self.geom, self._corner_rows(), r, e, out[0], self.material)
+                if reference and self.mode == "incremental":
+                    pair = lk.near_reference(self.geom, self._corner_rows(), r, e, out[0], self.material)
                     if links.reference is None:
                         links.reference = np.zeros((2, 3, hi - lo), np.float32)
                     if whole:
-                        links.reference[:] = reference
+                        links.reference[:] = pair
                     else:
-                        compiled.scatter(links.reference, idx - lo, reference)
+                        compiled.scatter(links.reference, idx - lo, pair)
             else:
                 args = (self.tree, self.geom, self._triangles_mm)
                 flags = (run in (1, 3), self.material, run < 2)
@@ -451,20 +454,19 @@ class SubsurfaceSolver:
         return self._relink_scored(parts, stale, E_node, score)
 
     def _relink_scored(self, parts, stale, E_node, score=None):
-        """``_relink`` once it is known which far links of ``parts`` are
+        """``_relink`` once it is known which links of ``parts`` are
         ``stale`` (k,) bool (live links only), or, with an update budget,
-        their staleness ``score`` (k,); with neither, every live far link is
-        stale. Near links are judged here, after a move, by their estimates
-        (``_near_staleness``). Keeps the scores when links are left deferred,
-        for the solves that settle them (no motion in between: same
-        scores)."""
+        their staleness ``score`` (k,); with neither (a whole-mesh
+        deformation), every live far link is stale, and near links by their
+        estimates (``_near_staleness``). Keeps the scores when links are
+        left deferred, for the solves that settle them (no motion in
+        between: same scores)."""
         history = self._history
         limit = self._stale_limit
         everything = stale is None and score is None
         if everything:
             stale = [~p.dead for p in parts]
-        if self._moved:
-            self._near_staleness(parts, stale if score is None else score, everything)
+            self._near_staleness(parts, stale)
         if stale is None:
             stale = [_stale(p.dead, sc, limit) for p, sc in zip(parts, score, strict=True)]
         n_stale = sum(int(np.count_nonzero(m)) for m in stale)
@@ -494,45 +496,31 @@ class SubsurfaceSolver:
             self._scores.update({id(p): (p, np.zeros(p.recv.shape[0])) for p in kept if id(p) not in self._scores})
         return kept
 
-    def _near_staleness(self, parts, found, everything):
-        """Write the near links' staleness into ``found`` (per part, stale
-        (k,) bool, or with an update budget scores (k,)): their estimates'
-        change since their coefficients were computed
-        (``links.near_estimate`` against ``Links.reference``). Until it
-        is recomputed, a near link's coefficient follows its estimate (the
-        coefficient then times the estimate's ratio to its value then),
-        which leaves it within a small part of that change. Without a
-        budget, after a solve that left no stale link, only links with an
-        end moved since it are estimated (unless ``everything`` moved)."""
-        history, limit = self._history, self._stale_limit
-        moved = None
-        if not everything:
-            last = history.corners[:, history.rows - 1]
-            moved = np.any(self._corners() != last, axis=0)
-        # With a budget, links left stale by the last solve are estimated too.
-        estimated = None if self.update_budget is not None else moved
-        for p, x in zip(parts, found, strict=True):
+    def _near_staleness(self, parts, stale):
+        """After a whole-mesh deformation, whose bounds find every link
+        ``stale`` (per part, (k,) bool, written in place), which near links
+        with an estimate are: those whose estimate changed by more than the
+        limit since their coefficients were computed (``links.near_estimate``
+        against ``Links.reference``). A kept link's coefficient follows its
+        estimate (the coefficient then times the estimate's ratio to its
+        value then), which leaves it within a small part of that change, and
+        its epoch moves to this solve's (``_relink_stale``): a pose's bounds
+        judge it from the geometry now, where its coefficient is what the
+        estimate made it."""
+        limit = self._stale_limit
+        for p, x in zip(parts, stale, strict=True):
             b, kc = int(p.bounds[4]), int(p.bounds[2])
-            if b == p.recv.shape[0]:
-                continue
-            if p.reference is None:
-                # Links made in another mode: recomputed.
-                x[b:] = ~p.dead[b:] if x.dtype == bool else 1.0
+            if b == p.recv.shape[0] or p.reference is None:
                 continue
             r, e = p.recv[b:], p.emit[b:]
             coef = p.leaf_coef[:, b - kc :]
-            change = lk.near_estimate(self.geom, self._corner_rows(), r, e, self.material, estimated, p.reference, coef)
+            change = lk.near_estimate(self.geom, self._corner_rows(), r, e, self.material, p.reference, coef)
             dead = p.dead[b:]
             if dead.any():
                 coef[:, dead] = 0.0
-            # Only the coefficients of links with an end moved change.
-            self._touch(p, redo=slice(None) if moved is None else b + compiled.flatnonzero(moved[r] | moved[e]))
-            if x.dtype == bool:
-                x[b:] = ~dead & (change > limit)
-            else:
-                # A change it cannot tell (inf) ranks as one of 100%, so that
-                # a budget's priorities (score times share) stay finite.
-                x[b:] = np.minimum(change, 1.0)
+            self._touch(p, redo=slice(None))
+            x[b:] = ~dead & (change > limit)
+            self._refreshed[id(p)] = b + compiled.flatnonzero(~x[b:] & ~dead)
 
     @property
     def _stale_limit(self):
@@ -568,22 +556,19 @@ class SubsurfaceSolver:
         (``links.link_staleness``; ``motion``: ``History.motion``, its
         ``links.motion_reach`` and optionally the bodies of ``_bodies``,
         in which case the number of links their bound decided is appended
-        to the list ``decided``); with ``mask``, the stale live links (k,)
-        bool instead. Exact scores only with an update budget, which ranks by
-        them. Of all links, the far ones only: the near links' entries are
-        zero, for ``_near_staleness``."""
-        b = int(links.bounds[4])
-        at = slice(0, b) if idx is None else idx
+        to the list ``decided``); with ``mask`` (all links), the stale live
+        links (k,) bool instead. Exact scores only with an update budget,
+        which ranks by them. Near links with an estimate are judged by it
+        afterwards (``_near_staleness``)."""
+        at = slice(None) if idx is None else idx
         r, e, epoch = links.recv[at], links.emit[at], links.epoch[at]
         args = (self.geom, self._corners(), self._history, *motion[:2], r, e, epoch, idx, links.bounds)
         bodies = motion[2] if len(motion) > 2 else None
         exact = self.update_budget is not None
-        dead = links.dead[:b] if mask else None
+        dead = links.dead if mask else None
         score, n = lk.link_staleness(*args, self.material, limit, bodies, exact, dead)
         if decided is not None:
             decided.append(n)
-        if idx is None:
-            score = np.concatenate([score, np.zeros(links.recv.shape[0] - b, score.dtype)])
         return score
 
     def _bodies(self, parts):
@@ -729,13 +714,15 @@ class SubsurfaceSolver:
                     todo = None
                 elif todo is None:
                     todo = compiled.flatnonzero(redo)
-                seconds = np.add(seconds, self._coefficients(p, todo))
-            # Dead links' epochs count for nothing, and near links are judged
-            # against their references (``_near_staleness``), not their epochs.
-            p.epoch[slice(None) if proof or todo is None else todo] = now
-            p.epoch[b:] = now
+                seconds = np.add(seconds, self._coefficients(p, todo, reference=False))
+            # Dead links' epochs count for nothing; near links kept by their
+            # estimates are judged from now on (``_near_staleness``).
+            p.epoch[near if proof else slice(None) if todo is None else todo] = now
+            if proof:
+                p.epoch[:b] = now
+            p.epoch[self._refreshed.get(id(p), slice(0))] = now
             recomputed += n_redo
-        seconds = np.add(seconds, self._coefficients(new))
+        seconds = np.add(seconds, self._coefficients(new, reference=proof))
         kept = [p for p in [*parts, new] if p.count]
         self._link_stats = self._stats(kept, tested + more, t_refine, seconds, recomputed, new.count)
         return kept
@@ -785,7 +772,7 @@ class SubsurfaceSolver:
             t = time.perf_counter()
             B = self._evaluate(parts, E_node, E_leaf, per_leaf)
             t_gather = time.perf_counter() - t
-        self._moved, self._touched, self._killed = False, {}, []
+        self._moved, self._touched, self._killed, self._refreshed = False, {}, [], {}
         t2 = time.perf_counter()
         self.stats.update(
             self._link_stats,

@@ -410,12 +410,12 @@ def test_concatenate_matches(monkeypatch):
     for name in ("recv", "emit", "bounds", "epoch", "cluster_coef", "leaf_coef", "reference"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     assert a.count == sum(p.count for p in parts) and not a.dead.any()
-    # Each near link's reference goes with it.
+    # Each near link's reference goes with it (zeros from parts without any).
     before = {}
     for p in parts:
         b4 = int(p.bounds[4])
         for j in np.flatnonzero(~p.dead[b4:]):
-            before[(int(p.recv[b4 + j]), int(p.emit[b4 + j]))] = p.reference[:, :, j]
+            before[(int(p.recv[b4 + j]), int(p.emit[b4 + j]))] = lk._references(p)[:, :, j]
     b4 = int(a.bounds[4])
     assert len(before) == a.recv.shape[0] - b4 > 0
     for j in range(0, a.recv.shape[0] - b4, 97):
@@ -427,9 +427,10 @@ def test_concatenate_matches(monkeypatch):
 
 
 def test_near_estimate_matches(monkeypatch):
-    """A wobbled incremental solve's near links: their estimates, their
-    change from their references (inf where a reference is zero) and the
-    coefficients that follow them, compiled and in numpy (single against
+    """A wobbled incremental solve's near links: their estimates, which of
+    them fit their coefficients, their change from their references (inf
+    where a reference is zero) and the coefficients that follow them,
+    compiled and in numpy (single against
     double precision, and the compiled code's own exponential and arc
     tangent)."""
     from .test_subsurface import _wobbled
@@ -439,20 +440,22 @@ def test_near_estimate_matches(monkeypatch):
     s.face_radiosity(sun(v, f))
     s.update_geometry(_wobbled(v, 2))
     p = s._links[0]
-    b = int(p.bounds[4])
+    b, kc = int(p.bounds[4]), int(p.bounds[2])
     r, e, rows = p.recv[b:], p.emit[b:], s._corner_rows()
     reference = p.reference.copy()
     assert 0 < np.count_nonzero(reference[0, 0] == 0) < r.size
-    moved = np.zeros(s.tree.n_leaves, bool)
-    moved[::3] = True
 
     def run():
         coef = np.zeros((3, r.size), np.float32)
         estimate = lk.near_estimate(s.geom, rows, r, e, MARBLE)
-        return estimate, lk.near_estimate(s.geom, rows, r, e, MARBLE, moved, reference, coef), coef
+        fitted = lk.near_reference(s.geom, rows, r, e, p.leaf_coef[:, b - kc :].copy(), MARBLE)
+        return estimate, fitted, lk.near_estimate(s.geom, rows, r, e, MARBLE, reference, coef), coef
 
-    (g1, c1, f1), (g2, c2, f2) = both(monkeypatch, run)
+    (g1, r1, c1, f1), (g2, r2, c2, f2) = both(monkeypatch, run)
     np.testing.assert_allclose(g1, g2, rtol=5e-5)
+    # Which estimates fit their coefficients (none exactly on the bound here).
+    assert np.array_equal(r1[0] == 0, r2[0] == 0) and 0 < np.count_nonzero(r1[0, 0]) < r.size
+    np.testing.assert_allclose(r1, r2, rtol=5e-5)
     assert np.array_equal(np.isinf(c1), np.isinf(c2)) and np.array_equal(c1 == 0, c2 == 0)
     finite = np.isfinite(c1)
     np.testing.assert_allclose(c1[finite], c2[finite], rtol=1e-3, atol=2e-6)
@@ -641,16 +644,13 @@ def _bent_ball():
 
 def test_staleness_matches(monkeypatch):
     """The incremental mode's staleness scores after a pose (single
-    precision components in both): of the far links (the near ones' are
-    zero, for their estimates), and of some links, near ones among them."""
+    precision components in both)."""
     s, links, motion = _bent_ball()
     limit = 0.01
     a, b = both(monkeypatch, lambda: s._staleness(links, motion, limit))
-    near = int(links.bounds[4])
-    assert 0 < np.count_nonzero(a > limit) < near < a.size
-    assert not a[near:].any() and not b[near:].any()
+    assert 0 < np.count_nonzero(a > limit) < a.size
     np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
-    some = np.arange(0, near, 7)
+    some = np.arange(0, a.size, 7)
     c, d = both(monkeypatch, lambda: s._staleness(links, motion, limit, some))
     np.testing.assert_allclose(c, a[some], rtol=1e-12)
     np.testing.assert_allclose(d, b[some], rtol=1e-12)

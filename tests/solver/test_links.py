@@ -269,7 +269,7 @@ def test_near_estimate_follows_the_form_factor(preset):
     actual = np.max(np.abs(F1 - F0) / F0, axis=0)
     assert np.percentile(actual, 90) > 0.01
     coef = np.zeros((3, r.size), np.float32)
-    change = lk.near_estimate(*now, r, e, m, None, reference, coef)
+    change = lk.near_estimate(*now, r, e, m, reference, coef)
     assert np.all(np.isinf(change[~fit]))
     assert np.all(np.abs(change[fit] - actual[fit]) <= 0.5 * actual[fit] + 2e-4)
     followed = np.max(np.abs(coef[:, fit] - F1[:, fit]) / F1[:, fit], axis=0, initial=0.0)
@@ -277,10 +277,6 @@ def test_near_estimate_follows_the_form_factor(preset):
     assert np.all(followed[kept] < 0.01)
     if preset == "marble":
         assert followed.max() < 2e-3 < actual[fit].max()
-    moved = np.zeros(tree.n_leaves, bool)
-    moved[r[:10]] = True
-    some = lk.near_estimate(*now, r, e, m, moved, reference)
-    assert np.all(some[~(moved[r] | moved[e])] == 0.0) and np.array_equal(some[:10], change[:10])
 
 
 def test_near_estimate_of_a_collapsed_emitter():
@@ -298,7 +294,7 @@ def test_near_estimate_of_a_collapsed_emitter():
     w[c] = w[a]
     F1, G1, now = _exact_and_estimate(tree, w, f, r, e, m)
     coef = np.full((3, r.size), -1.0, np.float32)
-    change = lk.near_estimate(*now, r, e, m, None, np.stack([G0, F0]).astype(np.float32), coef)
+    change = lk.near_estimate(*now, r, e, m, np.stack([G0, F0]).astype(np.float32), coef)
     # Every triangle with corners c and a collapsed, the one linked among them.
     tri = w[f][tree.order]
     collapsed = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) == 0.0

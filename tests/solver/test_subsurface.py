@@ -371,7 +371,6 @@ def test_incremental_keeps_links_within_a_part_that_moves_rigidly():
     E = sun(v, f)
     s = SubsurfaceSolver(v, f, m, mode="incremental")
     s.face_radiosity(E)
-    references = s._links[0].reference.copy()
     second = np.arange(len(v)) >= len(v) // 2
     c, a = np.array([24.0, 0.0, 0.0]), 0.4
     R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
@@ -388,14 +387,9 @@ def test_incremental_keeps_links_within_a_part_that_moves_rigidly():
     kept = ~links.dead & inside[links.recv] & inside[links.emit] & (links.kind >= 2)
     assert kept.sum() > 0.2 * links.count
     # Not linked again from scratch (half the mesh moved), and those links
-    # kept their first coefficients: the far ones their epochs, the near ones
-    # their references (their estimates read the same but for rounding).
+    # kept their first coefficients.
     assert s._history.rows == 2 and s.stats["recomputed"] < 0.5 * s.stats["links"]
-    b, kc = int(links.bounds[4]), int(links.bounds[2])
-    near = np.flatnonzero(kept[b:])
-    assert np.all(links.epoch[:b][kept[:b]] == 0) and near.size > 0.1 * kept.sum()
-    assert np.array_equal(links.reference[:, :, near], references[:, :, near])
-    np.testing.assert_allclose(links.leaf_coef[:, b - kc + near], references[1][:, near], rtol=1e-5)
+    assert np.all(links.epoch[kept] == 0)
     assert np.max(np.abs(B - _same_tree(s, w, E)) / B) < 0.01
 
 
