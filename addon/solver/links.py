@@ -310,8 +310,9 @@ def concatenate(parts):
 
 
 def _references(links):
-    """``links.reference``, or zeros (every near link recomputed at the next
-    move) where it has none (no near links, or links made in another mode)."""
+    """``links.reference``, or zeros where it has none (links made in a pose,
+    or in another mode): no estimates, so they are recomputed at the next
+    whole-mesh deformation."""
     if links.reference is not None:
         return links.reference
     return np.zeros((2, 3, links.recv.shape[0] - int(links.bounds[4])), np.float32)
@@ -930,9 +931,9 @@ def near_estimate(geom, tri, r, e, material, reference=None, coef=None, fit=None
     from it over the channels (inf where not finite, or where the estimate
     or the reference is not positive), and into ``coef`` (3, k), where the
     change is finite, the reference's coefficient times the estimate's
-    ratio to its own. Links r, e (k,) of leaves (dead
-    ones must not be given a ``coef``); ``tri`` (L, 9) float32: the leaf
-    triangles' corners (mm, tree order).
+    ratio to its own. Links r, e (k,) of leaves (dead ones must not be
+    given a ``coef``); ``tri`` (L, 9) float32: the leaf triangles' corners
+    (mm, tree order).
 
     A degenerate emitter (``form_factor``'s test) or a receiver without a
     normal has no estimate (NaN, so its change reads inf).

@@ -324,9 +324,7 @@ class SubsurfaceSolver:
         slice) of ``links`` get new coefficients, or that links to the
         receivers ``killed`` die."""
         if redo is not None:
-            before = self._touched.get(id(links), [])
-            whole = isinstance(before, slice) or isinstance(redo, slice)
-            self._touched[id(links)] = slice(None) if whole else [*before, redo]
+            self._touched[id(links)] = redo
         if killed is not None:
             self._killed.append(killed)
 
@@ -518,7 +516,6 @@ class SubsurfaceSolver:
             dead = p.dead[b:]
             if dead.any():
                 coef[:, dead] = 0.0
-            self._touch(p, redo=slice(None))
             x[b:] = ~dead & (change > limit)
             self._refreshed[id(p)] = b + compiled.flatnonzero(~x[b:] & ~dead)
 
@@ -717,10 +714,12 @@ class SubsurfaceSolver:
                 seconds = np.add(seconds, self._coefficients(p, todo, reference=False))
             # Dead links' epochs count for nothing; near links kept by their
             # estimates are judged from now on (``_near_staleness``).
-            p.epoch[near if proof else slice(None) if todo is None else todo] = now
             if proof:
                 p.epoch[:b] = now
-            p.epoch[self._refreshed.get(id(p), slice(0))] = now
+                p.epoch[near] = now
+                p.epoch[self._refreshed.get(id(p), slice(0))] = now
+            else:
+                p.epoch[slice(None) if todo is None else todo] = now
             recomputed += n_redo
         seconds = np.add(seconds, self._coefficients(new, reference=proof))
         kept = [p for p in [*parts, new] if p.count]
@@ -913,7 +912,7 @@ class SubsurfaceSolver:
         ordered = parts[:n_sorted]
         touched = [self._touched.get(id(p)) for p in ordered]
         n_touched = sum(k.size for k in self._killed) + sum(
-            p.count if isinstance(redo, slice) else sum(i.size for i in redo)
+            p.count if isinstance(redo, slice) else redo.size
             for p, redo in zip(ordered, touched, strict=True)
             if redo is not None
         )
@@ -941,8 +940,10 @@ class SubsurfaceSolver:
                 if not was or isinstance(redo, slice):
                     dirty[p.recv] = True
                     continue
-                for i in redo or ():
-                    compiled.parallel_map(lambda lo, hi, p=p, i=i: compiled.mark(p.recv, i, dirty, lo, hi), i.size)
+                if redo is not None:
+                    compiled.parallel_map(
+                        lambda lo, hi, p=p, redo=redo: compiled.mark(p.recv, redo, dirty, lo, hi), redo.size
+                    )
                 self._dirty_runs(p, changed, dirty)
             if np.count_nonzero(dirty) > _DIRTY_SHARE * dirty.size:
                 dirty = None
