@@ -215,7 +215,7 @@ class SubsurfaceSolver:
         # For a partial gather (``_regather``): the last solve's sums, per
         # part (by id) the links recomputed since, and the killed links'
         # receivers.
-        self._kept, self._touched, self._killed, self._refreshed = None, {}, [], {}
+        self._kept, self._touched, self._killed = None, {}, []
         self._geometry()
 
     # -- geometry and material -------------------------------------------------
@@ -502,9 +502,9 @@ class SubsurfaceSolver:
         against ``Links.reference``). A kept link's coefficient follows its
         estimate (the coefficient then times the estimate's ratio to its
         value then), which leaves it within a small part of that change, and
-        its epoch moves to this solve's (``_relink_stale``): a pose's bounds
-        judge it from the geometry now, where its coefficient is what the
-        estimate made it."""
+        its epoch moves to this solve's, as every link's (``_relink_stale``):
+        a pose's bounds judge it from the geometry now, where its
+        coefficient is what the estimate made it."""
         limit = self._stale_limit
         for p, x in zip(parts, stale, strict=True):
             b, kc = int(p.bounds[4]), int(p.bounds[2])
@@ -517,7 +517,6 @@ class SubsurfaceSolver:
             if dead.any():
                 coef[:, dead] = 0.0
             x[b:] = ~dead & (change > limit)
-            self._refreshed[id(p)] = b + compiled.flatnonzero(~x[b:] & ~dead)
 
     @property
     def _stale_limit(self):
@@ -712,14 +711,11 @@ class SubsurfaceSolver:
                 elif todo is None:
                     todo = compiled.flatnonzero(redo)
                 seconds = np.add(seconds, self._coefficients(p, todo, reference=False))
-            # Dead links' epochs count for nothing; near links kept by their
-            # estimates are judged from now on (``_near_staleness``).
-            if proof:
-                p.epoch[:b] = now
-                p.epoch[near] = now
-                p.epoch[self._refreshed.get(id(p), slice(0))] = now
-            else:
-                p.epoch[slice(None) if todo is None else todo] = now
+            # Dead links' epochs count for nothing. After a whole-mesh
+            # deformation every live link is at the geometry now: recomputed,
+            # or a near link whose coefficient followed its estimate
+            # (``_near_staleness``).
+            p.epoch[slice(None) if proof or todo is None else todo] = now
             recomputed += n_redo
         seconds = np.add(seconds, self._coefficients(new, reference=proof))
         kept = [p for p in [*parts, new] if p.count]
@@ -771,7 +767,7 @@ class SubsurfaceSolver:
             t = time.perf_counter()
             B = self._evaluate(parts, E_node, E_leaf, per_leaf)
             t_gather = time.perf_counter() - t
-        self._moved, self._touched, self._killed, self._refreshed = False, {}, [], {}
+        self._moved, self._touched, self._killed = False, {}, []
         t2 = time.perf_counter()
         self.stats.update(
             self._link_stats,

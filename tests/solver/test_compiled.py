@@ -430,9 +430,8 @@ def test_near_estimate_matches(monkeypatch):
     """A wobbled incremental solve's near links: their estimates, which of
     them fit their coefficients, their change from their references (inf
     where a reference is zero) and the coefficients that follow them,
-    compiled and in numpy (single against
-    double precision, and the compiled code's own exponential and arc
-    tangent)."""
+    compiled and in numpy (single against double precision, and the
+    compiled code's own exponential and arc tangent)."""
     from .test_subsurface import _wobbled
 
     v, f = ball(4)
